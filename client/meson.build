@@ -1,0 +1,9 @@
+# rsdctl, the command-line client.
+rsdctl = executable('rsdctl',
+  'rsdctl.c', 'scene.c', 'rpc.c', 'table.c', 'progress.c',
+  dependencies : [rsd_common_dep, m_dep],
+  install : true)
+
+install_data('rsdctl.bash-completion',
+  rename : 'rsdctl',
+  install_dir : get_option('datadir') / 'bash-completion' / 'completions')

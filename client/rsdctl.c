@@ -1,0 +1,1317 @@
+/* rsdctl: the command-line client of rsdd.
+ *
+ * One verb table drives dispatch, argument counts, --help (top level and per command) and
+ * the completion data (--list-commands, COMMAND --list-options). Global options are
+ * accepted before and after the command; each command adds its own. */
+#include "client/rsdctl.h"
+
+#include <getopt.h>
+#include <inttypes.h>
+#include <limits.h>
+#include <langinfo.h>
+#include <locale.h>
+#include <math.h>
+#include <stdarg.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+#include <time.h>
+#include <unistd.h>
+
+#include "client/table.h"
+#include "common/util.h"
+#include "proto/errors.h"
+#include "proto/message.h"
+
+#ifndef RSD_VERSION
+#define RSD_VERSION "unknown"
+#endif
+
+#define SYSTEM_SOCKET "/run/rsd/rsd.sock"
+
+json_mode arg_json = JSON_OFF;
+bool arg_legend = true;
+bool arg_progress = true;
+uint64_t arg_timeout_usec = 30 * 1000000ull;
+int64_t arg_frames = -1, arg_width = -1, arg_height = -1, arg_fps = -1;
+const char *arg_label = NULL;
+const char *arg_state = NULL;
+bool arg_no_wait = false;
+
+static const char *arg_socket = NULL;
+static bool arg_help = false, arg_version = false, arg_list_commands = false, arg_list_options = false;
+
+/* ---- helpers shared with scene.c ---- */
+
+const char *socket_path(void) {
+        static char buf[PATH_MAX];
+        if (arg_socket)
+                return arg_socket;
+        const char *e = getenv("RSD_SOCKET");
+        if (e && *e)
+                return e;
+        if (access(SYSTEM_SOCKET, F_OK) == 0)
+                return SYSTEM_SOCKET;
+        e = getenv("XDG_RUNTIME_DIR");
+        if (e && *e && snprintf(buf, sizeof(buf), "%s/rsd.sock", e) < (int)sizeof(buf))
+                return buf;
+        return SYSTEM_SOCKET;
+}
+
+static void connect_hint(int r, const char *path) {
+        switch (-r) {
+        case ENOENT:
+        case ECONNREFUSED:
+                if (-r == ECONNREFUSED)
+                        fprintf(stderr, "rsdctl: The socket exists but nobody accepts connections on it (stale socket).\n");
+                fprintf(stderr,
+                        "rsdctl: Start the system service with 'systemctl start rsd.socket', or your own daemon\n"
+                        "rsdctl: with 'rsdd --socket %s'; --socket and $RSD_SOCKET choose another socket.\n",
+                        path);
+                break;
+        case EACCES:
+        case EPERM:
+                fprintf(stderr, "rsdctl: The system socket is for members of the group 'rsd' "
+                                "(sudo usermod -aG rsd $USER, then log in again).\n");
+                break;
+        case ENAMETOOLONG:
+                fprintf(stderr, "rsdctl: A Unix socket path has at most 107 bytes.\n");
+                break;
+        default:
+                break;
+        }
+}
+
+int connect_daemon(rpc_client **ret, bool for_status) {
+        const char *path = socket_path();
+        rpc_client *c = NULL;
+        int r = rpc_connect(path, arg_timeout_usec, &c);
+        if (r < 0) {
+                if (for_status)
+                        fprintf(stderr, "rsdctl: rsdd is not running (cannot connect to %s: %s)\n", path,
+                                strerror(-r));
+                else
+                        fprintf(stderr, "rsdctl: cannot connect to rsdd at %s: %s\n", path, strerror(-r));
+                connect_hint(r, path);
+                return for_status ? EXIT_USAGE : EXIT_CONNECT;
+        }
+        c->timeout_usec = arg_timeout_usec;
+        *ret = c;
+        return EXIT_OK;
+}
+
+int call_failed(rpc_client *c, int r) {
+        if (r == RPC_ERR_DAEMON) {
+                fprintf(stderr, "rsdctl: %s\n", c->err_message);
+                /* With --json, scripts get the error as an object on stdout too. */
+                if (arg_json) {
+                        cJSON *o = cJSON_CreateObject(), *e = cJSON_AddObjectToObject(o, "error");
+                        cJSON_AddNumberToObject(e, "code", c->err_code);
+                        cJSON_AddStringToObject(e, "message", c->err_message);
+                        cJSON_AddStringToObject(e, "name", c->err_name);
+                        if (e)
+                                print_json(o);
+                        cJSON_Delete(o);
+                }
+                return EXIT_DAEMON;
+        }
+        fprintf(stderr, "rsdctl: %s\n", c->errmsg[0] ? c->errmsg : strerror(-r));
+        return EXIT_CONNECT;
+}
+
+int usage_error(const char *verb, const char *fmt, ...) {
+        va_list ap;
+        fputs("rsdctl: ", stderr);
+        va_start(ap, fmt);
+        vfprintf(stderr, fmt, ap);
+        va_end(ap);
+        fprintf(stderr, "\nTry 'rsdctl %s%s--help' for more information.\n", verb ? verb : "", verb ? " " : "");
+        return EXIT_USAGE;
+}
+
+static int parse_int(const char *s, int64_t min, int64_t max, int64_t *ret) {
+        if (!s || !*s || *s == ' ' || *s == '+')
+                return -EINVAL;
+        char *end;
+        errno = 0;
+        long long v = strtoll(s, &end, 10);
+        if (errno || *end || v < min || v > max)
+                return -EINVAL;
+        *ret = v;
+        return 0;
+}
+
+int parse_id(const char *s, int64_t *ret) {
+        return parse_int(s, 1, (int64_t)1 << 53, ret);
+}
+
+/* jq-style pretty printing, two spaces per level; scalars (and their escaping) by cJSON. */
+static void print_json_pretty(FILE *f, const cJSON *v, int depth) {
+        if ((cJSON_IsObject(v) || cJSON_IsArray(v)) && v->child) {
+                bool obj = cJSON_IsObject(v);
+                fputc(obj ? '{' : '[', f);
+                const cJSON *it;
+                cJSON_ArrayForEach(it, v) {
+                        fprintf(f, "\n%*s", 2 * (depth + 1), "");
+                        if (obj) {
+                                cJSON *k = cJSON_CreateString(it->string ? it->string : "");
+                                char *ks = k ? cJSON_PrintUnformatted(k) : NULL;
+                                fprintf(f, "%s: ", ks ? ks : "\"\"");
+                                free(ks);
+                                cJSON_Delete(k);
+                        }
+                        print_json_pretty(f, it, depth + 1);
+                        if (it->next)
+                                fputc(',', f);
+                }
+                fprintf(f, "\n%*s%c", 2 * depth, "", obj ? '}' : ']');
+                return;
+        }
+        char *s = cJSON_PrintUnformatted(v);
+        fputs(s ? s : "null", f);
+        free(s);
+}
+
+char *json_format_pretty(const cJSON *v) {
+        char *buf = NULL;
+        size_t len = 0;
+        FILE *f = open_memstream(&buf, &len);
+        if (!f)
+                return NULL;
+        print_json_pretty(f, v, 0);
+        fputc('\n', f);
+        if (fclose(f) != 0) {
+                free(buf);
+                return NULL;
+        }
+        return buf;
+}
+
+void print_json(const cJSON *v) {
+        if (arg_json == JSON_SHORT) {
+                char *s = cJSON_PrintUnformatted(v);
+                if (!s) {
+                        fprintf(stderr, "rsdctl: out of memory\n");
+                        return;
+                }
+                fputs(s, stdout);
+                fputc('\n', stdout);
+                free(s);
+        } else {
+                print_json_pretty(stdout, v, 0);
+                fputc('\n', stdout);
+        }
+}
+
+const char *json_str(const cJSON *o, const char *key) {
+        const cJSON *v = cJSON_GetObjectItemCaseSensitive(o, key);
+        return cJSON_IsString(v) ? v->valuestring : NULL;
+}
+
+bool json_num(const cJSON *o, const char *key, double *ret) {
+        const cJSON *v = cJSON_GetObjectItemCaseSensitive(o, key);
+        if (!cJSON_IsNumber(v))
+                return false;
+        *ret = v->valuedouble;
+        return true;
+}
+
+int64_t json_int(const cJSON *o, const char *key, int64_t def) {
+        double d;
+        if (!json_num(o, key, &d) || !isfinite(d) || fabs(d) > 9e15)
+                return def;
+        return (int64_t)d;
+}
+
+volatile sig_atomic_t got_signal = 0;
+volatile sig_atomic_t last_signal = 0;
+static sigset_t saved_mask;
+static bool signals_trapped = false;
+
+static void on_signal(int sig) {
+        got_signal++;
+        last_signal = sig;
+}
+
+void trap_signals(rpc_client *c, const int *sigs, size_t n) {
+        struct sigaction sa = { .sa_handler = on_signal };   /* no SA_RESTART: wake ppoll */
+        sigemptyset(&sa.sa_mask);
+        sigset_t block;
+        sigemptyset(&block);
+        for (size_t i = 0; i < n; i++) {
+                sigaction(sigs[i], &sa, NULL);
+                sigaddset(&block, sigs[i]);
+        }
+        sigprocmask(SIG_BLOCK, &block, signals_trapped ? NULL : &saved_mask);
+        signals_trapped = true;
+        c->wait_mask = &saved_mask;
+}
+
+_Noreturn void die_by_signal(int sig) {
+        fflush(stdout);
+        fflush(stderr);
+        signal(sig, SIG_DFL);
+        raise(sig);        /* pending while blocked */
+        sigset_t s;
+        sigemptyset(&s);
+        sigaddset(&s, sig);
+        sigprocmask(SIG_UNBLOCK, &s, NULL);
+        _exit(128 + sig);
+}
+
+/* ---- options and verbs ---- */
+
+enum {
+        ARG_VERSION = 0x100,
+        ARG_SOCKET,
+        ARG_JSON,
+        ARG_NO_LEGEND,
+        ARG_NO_PROGRESS,
+        ARG_TIMEOUT,
+        ARG_LIST_COMMANDS,
+        ARG_LIST_OPTIONS,
+        ARG_FRAMES,
+        ARG_LABEL,
+        ARG_WIDTH,
+        ARG_HEIGHT,
+        ARG_FPS,
+        ARG_NO_WAIT,
+        ARG_STATE,
+};
+
+typedef struct option_def {
+        const char *name;
+        int short_name;      /* 0: none */
+        int has_arg;         /* no_argument, required_argument, optional_argument */
+        int id;
+        const char *metavar;
+        const char *help;
+} option_def;
+
+static const option_def global_options[] = {
+        { "help", 'h', no_argument, 'h', NULL, "Show this help (with a command: the command's help)" },
+        { "version", 0, no_argument, ARG_VERSION, NULL, "Show the versions of rsdctl and of the daemon" },
+        { "socket", 0, required_argument, ARG_SOCKET, "PATH", "Talk to the rsdd listening at PATH" },
+        { "json", 0, optional_argument, ARG_JSON, "MODE",
+          "Print the result as JSON: pretty (the default\nwith no MODE), short (one line) or off" },
+        { "no-legend", 0, no_argument, ARG_NO_LEGEND, NULL, "Print tables without header and footer" },
+        { "no-progress", 0, no_argument, ARG_NO_PROGRESS, NULL, "Do not report progress on stderr" },
+        { "timeout", 0, required_argument, ARG_TIMEOUT, "SEC",
+          "Wait at most SEC seconds for each answer of\nrsdd (default 30, 0 waits forever)" },
+        { "list-commands", 0, no_argument, ARG_LIST_COMMANDS, NULL, "List the commands, one per line" },
+        { "list-options", 0, no_argument, ARG_LIST_OPTIONS, NULL,
+          "List the options (of COMMAND when given),\none per line" },
+};
+
+static const option_def record_options[] = {
+        { "frames", 0, required_argument, ARG_FRAMES, "N", "Frames to store, 1..10000 (default 200)" },
+        { "label", 0, required_argument, ARG_LABEL, "LABEL", "A label for the scene, up to 200 bytes" },
+        { "width", 0, required_argument, ARG_WIDTH, "W", "Mode width in pixels" },
+        { "height", 0, required_argument, ARG_HEIGHT, "H", "Mode height in pixels" },
+        { "fps", 0, required_argument, ARG_FPS, "F", "Mode frame rate" },
+        { "no-wait", 0, no_argument, ARG_NO_WAIT, NULL, "Print the scene id and return at once" },
+};
+
+static const option_def list_options[] = {
+        { "label", 0, required_argument, ARG_LABEL, "LABEL", "Only scenes with exactly this label" },
+        { "state", 0, required_argument, ARG_STATE, "STATE",
+          "Only scenes in STATE: recording, complete,\nfailed or rejected" },
+};
+
+static int verb_status(int argc, char **argv);
+static int verb_device_list(int argc, char **argv);
+static int verb_device_info(int argc, char **argv);
+static int verb_monitor(int argc, char **argv);
+static int verb_help(int argc, char **argv);
+
+typedef struct verb {
+        const char *name;            /* "scene record" */
+        unsigned min_args, max_args; /* positional arguments */
+        int (*run)(int argc, char **argv);
+        const char *args;            /* their synopsis, "ID DIR" */
+        const char *summary;
+        const char *description;
+        const option_def *options;
+        size_t n_options;
+} verb;
+
+#define OPTIONS(o) .options = (o), .n_options = RSD_ARRAY_SIZE(o)
+
+static const verb verbs[] = {
+        {
+                .name = "status", .run = verb_status, .min_args = 0, .max_args = 0,
+                .args = "",
+                .summary = "Show the daemon's state, camera and scene counts",
+                .description =
+                        "Shows the daemon's version and protocol, its uptime, database and socket, the camera's\n"
+                        "state, model and serial, scene counts by state and the recording in progress.\n"
+                        "Exits with status 3 when rsdd is not running.\n",
+        },
+        {
+                .name = "device list", .run = verb_device_list, .min_args = 0, .max_args = 0,
+                .args = "",
+                .summary = "List the cameras rsdd knows",
+                .description =
+                        "Lists the cameras with serial, model, driver, port and whether each is attached and\n"
+                        "streaming.\n",
+        },
+        {
+                .name = "device info", .run = verb_device_info, .min_args = 0, .max_args = 1,
+                .args = "[SERIAL]",
+                .summary = "Show a camera's modes, intrinsics and controls",
+                .description =
+                        "Shows everything known about the camera with serial SERIAL (default: the daemon's\n"
+                        "camera): firmware, driver and USB port, baseline and depth scale, the modes it offers\n"
+                        "with the intrinsics of each resolution, and the controls in effect.\n",
+        },
+        {
+                .name = "scene record", .run = verb_scene_record, .min_args = 0, .max_args = 0,
+                .args = "",
+                .summary = "Record a scene and wait until it is stored",
+                .description =
+                        "Records a static scene: the camera stores --frames frames in the given mode (fields\n"
+                        "not given come from the camera's default mode). rsdctl waits until the scene is\n"
+                        "complete or failed, showing progress on stderr (a bar on a terminal, a line every\n"
+                        "10% otherwise), then shows the scene as 'scene show' does. Ctrl-C cancels the\n"
+                        "recording (a second Ctrl-C stops waiting). Exits with status 1 when the scene\n"
+                        "ends failed, the reason on stderr. With --no-wait, prints the new scene's id\n"
+                        "and returns while the daemon records.\n",
+                OPTIONS(record_options),
+        },
+        {
+                .name = "scene list", .run = verb_scene_list, .min_args = 0, .max_args = 0,
+                .args = "",
+                .summary = "List scenes, newest first",
+                .description =
+                        "Lists the scenes (id, label, state, creation time, frames, mode, camera), newest\n"
+                        "first, optionally only those with a label or in a state.\n",
+                OPTIONS(list_options),
+        },
+        {
+                .name = "scene show", .run = verb_scene_show, .min_args = 1, .max_args = 1,
+                .args = "ID",
+                .summary = "Show a scene's details",
+                .description =
+                        "Shows all fields of scene ID as 'key: value' lines; nested objects are flattened\n"
+                        "('camera.model: D435').\n",
+        },
+        {
+                .name = "scene delete", .run = verb_scene_delete, .min_args = 1, .max_args = 1,
+                .args = "ID",
+                .summary = "Delete a scene and its frames",
+                .description =
+                        "Deletes scene ID and its frames from the database. A scene that is recording must\n"
+                        "be cancelled first.\n",
+        },
+        {
+                .name = "scene cancel", .run = verb_scene_cancel, .min_args = 1, .max_args = 1,
+                .args = "ID",
+                .summary = "Cancel a recording in progress",
+                .description =
+                        "Cancels the recording of scene ID, which ends failed with reason 'cancelled'; the\n"
+                        "frames stored so far stay.\n",
+        },
+        {
+                .name = "scene export", .run = verb_scene_export, .min_args = 2, .max_args = 2,
+                .args = "ID DIR",
+                .summary = "Write a scene's frames as PNG files to DIR",
+                .description =
+                        "Writes scene ID to the directory DIR (created if needed) in the export layout:\n"
+                        "DIR/camera.json (camera, intrinsics and scene metadata), DIR/depth/NNNNNN.png (16-bit\n"
+                        "grey, Z16 units of depth_scale, 0 = no data) and DIR/color/NNNNNN.png (8-bit RGB).\n"
+                        "Every file is written atomically; existing files are replaced. Reports the number\n"
+                        "of frames and bytes written (--json: {\"dir\", \"frames\", \"bytes\"}).\n",
+        },
+        {
+                .name = "monitor", .run = verb_monitor, .min_args = 0, .max_args = UINT_MAX,
+                .args = "[TOPIC...]",
+                .summary = "Print events as they happen, until Ctrl-C",
+                .description =
+                        "Subscribes to the events of the topics given (scene, camera; default: all) and\n"
+                        "prints one line per event until interrupted or rsdd closes the connection: a\n"
+                        "readable line, or with --json the notification as one JSON object per line.\n",
+        },
+        {
+                .name = "help", .run = verb_help, .min_args = 0, .max_args = UINT_MAX,
+                .args = "[COMMAND...]",
+                .summary = "Show the help of a command",
+                .description =
+                        "Shows the help of COMMAND, or this program's help without one.\n",
+        },
+};
+
+static bool has_options(const verb *v) {
+        return v->n_options > 0;
+}
+
+static const verb *find_verb(int argc, char **argv, int *consumed) {
+        for (size_t i = 0; i < RSD_ARRAY_SIZE(verbs); i++) {
+                const char *p = verbs[i].name;
+                int k = 0;
+                for (;;) {
+                        const char *sp = strchr(p, ' ');
+                        size_t n = sp ? (size_t)(sp - p) : strlen(p);
+                        if (k >= argc || strlen(argv[k]) != n || strncmp(argv[k], p, n) != 0)
+                                break;
+                        k++;
+                        if (!sp) {
+                                *consumed = k;
+                                return &verbs[i];
+                        }
+                        p = sp + 1;
+                }
+        }
+        return NULL;
+}
+
+/* "scene" for "scene record": commands grouped under a first word. */
+static bool is_group(const char *word) {
+        size_t n = strlen(word);
+        for (size_t i = 0; i < RSD_ARRAY_SIZE(verbs); i++)
+                if (strncmp(verbs[i].name, word, n) == 0 && verbs[i].name[n] == ' ')
+                        return true;
+        return false;
+}
+
+static void option_synopsis(const option_def *o, char *buf, size_t n) {
+        if (o->has_arg == required_argument)
+                snprintf(buf, n, "--%s=%s", o->name, o->metavar);
+        else if (o->has_arg == optional_argument)
+                snprintf(buf, n, "--%s[=%s]", o->name, o->metavar);
+        else
+                snprintf(buf, n, "--%s", o->name);
+}
+
+static void print_options(FILE *f, const option_def *opts, size_t n) {
+        for (size_t i = 0; i < n; i++) {
+                char syn[64], sh[8] = "   ";
+                option_synopsis(&opts[i], syn, sizeof(syn));
+                if (opts[i].short_name)
+                        snprintf(sh, sizeof(sh), "-%c ", opts[i].short_name);
+                fprintf(f, "  %s%-21s ", sh, syn);
+                /* Continuation lines of the help text line up with its first line. */
+                for (const char *p = opts[i].help; *p; p++) {
+                        fputc(*p, f);
+                        if (*p == '\n')
+                                fprintf(f, "%27s", "");
+                }
+                fputc('\n', f);
+        }
+}
+
+static void verb_synopsis(const verb *v, bool expand_options, char *buf, size_t n) {
+        size_t len = (size_t)snprintf(buf, n, "%s", v->name);
+        if (has_options(v) && len < n) {
+                if (!expand_options)
+                        len += (size_t)snprintf(buf + len, n - len, " [OPTIONS...]");
+                else
+                        for (size_t i = 0; i < v->n_options && len < n; i++) {
+                                char syn[64];
+                                option_synopsis(&v->options[i], syn, sizeof(syn));
+                                len += (size_t)snprintf(buf + len, n - len, " [%s]", syn);
+                        }
+        }
+        if (v->args[0] && len < n)
+                snprintf(buf + len, n - len, " %s", v->args);
+}
+
+static void print_commands(FILE *f, const char *group) {
+        for (size_t i = 0; i < RSD_ARRAY_SIZE(verbs); i++) {
+                const verb *v = &verbs[i];
+                if (group && !(strncmp(v->name, group, strlen(group)) == 0 && v->name[strlen(group)] == ' '))
+                        continue;
+                char syn[128];
+                verb_synopsis(v, false, syn, sizeof(syn));
+                fprintf(f, "  %-26s %s\n", syn, v->summary);
+        }
+}
+
+static void help_main(void) {
+        printf("rsdctl - control rsdd, the RealSense depth capture daemon\n"
+               "\n"
+               "SYNOPSIS\n"
+               "  rsdctl [OPTIONS...] COMMAND [ARGS...]\n"
+               "\n"
+               "DESCRIPTION\n"
+               "  rsdctl talks to rsdd over its Unix socket (JSON-RPC 2.0, one JSON object per\n"
+               "  line). Results are shown as tables or 'key: value' lines, or with --json as\n"
+               "  JSON on stdout; errors and progress go to stderr (with --json, an error of\n"
+               "  rsdd is also printed on stdout as {\"error\": {\"code\", \"message\", \"name\"}}).\n"
+               "\n"
+               "COMMANDS\n");
+        print_commands(stdout, NULL);
+        printf("\n"
+               "  'rsdctl COMMAND --help' and 'rsdctl help COMMAND' show a command's options.\n"
+               "\n"
+               "OPTIONS\n"
+               "  Accepted before or after the command.\n");
+        print_options(stdout, global_options, RSD_ARRAY_SIZE(global_options));
+        printf("\n"
+               "EXIT STATUS\n"
+               "  0  Success.\n"
+               "  1  rsdd reported an error (its message on stderr), a recording ended failed,\n"
+               "     or 'scene export' could not write its files.\n"
+               "  2  rsdd could not be reached, the connection broke or timed out, or it sent\n"
+               "     something rsdctl does not understand.\n"
+               "  3  Usage error: an unknown command or option, a bad argument. 'status' also\n"
+               "     exits with 3 when rsdd is not running.\n"
+               "  A command killed by a signal (a second Ctrl-C) exits with 128 + the signal.\n"
+               "\n"
+               "ENVIRONMENT\n"
+               "  RSD_SOCKET       The socket to use when --socket is not given.\n"
+               "  XDG_RUNTIME_DIR  A user's own rsdd listens at $XDG_RUNTIME_DIR/rsd.sock, used\n"
+               "                   when the system socket does not exist.\n"
+               "\n"
+               "FILES\n"
+               "  " SYSTEM_SOCKET "\n"
+               "      The system service's socket (rsd.socket); members of the group 'rsd' may\n"
+               "      connect.\n"
+               "  $XDG_RUNTIME_DIR/rsd.sock\n"
+               "      The socket of a user's own daemon ('rsdd --socket PATH').\n"
+               "\n"
+               "  The socket used is the first of: --socket, $RSD_SOCKET, " SYSTEM_SOCKET " if\n"
+               "  it exists, $XDG_RUNTIME_DIR/rsd.sock.\n"
+               "\n"
+               "EXAMPLES\n"
+               "  rsdctl status\n"
+               "  rsdctl device info\n"
+               "  rsdctl scene record --frames 300 --label desk --width 848 --height 480 --fps 30\n"
+               "  id=$(rsdctl scene record --no-wait --frames 50)\n"
+               "  rsdctl scene list --state complete\n"
+               "  rsdctl --json=short scene show 7\n"
+               "  rsdctl scene export 7 ~/data/desk\n"
+               "  rsdctl --json monitor scene\n"
+               "\n"
+               "SEE ALSO\n"
+               "  rsdd(8), proto/PROTOCOL.md (the protocol)\n"
+               "\n"
+               "rsdctl %s, protocol %d\n",
+               RSD_VERSION, RSD_PROTOCOL_VERSION);
+}
+
+static void help_verb(const verb *v) {
+        char syn[512];
+        verb_synopsis(v, true, syn, sizeof(syn));
+        /* The synopsis, wrapped before an option at 79 columns. */
+        const char *lead = "Usage: rsdctl [OPTIONS...] ";
+        size_t col = strlen(lead);
+        fputs(lead, stdout);
+        for (char *w = strtok(syn, " "); w; w = strtok(NULL, " ")) {
+                if (col > strlen(lead) && col + 1 + strlen(w) > 79 && w[0] == '[') {
+                        printf("\n%*s", (int)strlen(lead), "");
+                        col = strlen(lead);
+                } else if (col > strlen(lead)) {
+                        putchar(' ');
+                        col++;
+                }
+                fputs(w, stdout);
+                col += strlen(w);
+        }
+        printf("\n\n%s.\n\n", v->summary);
+        fputs(v->description, stdout);
+        if (has_options(v)) {
+                printf("\nOptions:\n");
+                print_options(stdout, v->options, v->n_options);
+        }
+        printf("\nGlobal options (see 'rsdctl --help'):\n");
+        /* Without the completion helpers, which come last. */
+        print_options(stdout, global_options, RSD_ARRAY_SIZE(global_options) - 2);
+}
+
+static void help_group(const char *group) {
+        printf("Usage: rsdctl [OPTIONS...] %s SUBCOMMAND [ARGS...]\n\nSubcommands:\n", group);
+        print_commands(stdout, group);
+        printf("\nSee 'rsdctl %s SUBCOMMAND --help'.\n", group);
+}
+
+static void list_option_names(const option_def *opts, size_t n) {
+        for (size_t i = 0; i < n; i++) {
+                if (opts[i].has_arg != required_argument)
+                        printf("--%s\n", opts[i].name);
+                if (opts[i].has_arg != no_argument)
+                        printf("--%s=\n", opts[i].name);
+                if (opts[i].short_name)
+                        printf("-%c\n", opts[i].short_name);
+        }
+}
+
+/* The help verb, also reached through --help. */
+static int verb_help(int argc, char **argv) {
+        if (argc == 0) {
+                help_main();
+                return EXIT_OK;
+        }
+        int consumed = 0;
+        const verb *v = find_verb(argc, argv, &consumed);
+        if (v && consumed == argc) {
+                help_verb(v);
+                return EXIT_OK;
+        }
+        if (!v && argc == 1 && is_group(argv[0])) {
+                help_group(argv[0]);
+                return EXIT_OK;
+        }
+        return usage_error(NULL, "no such command: '%s%s%s'", argv[0], argc > 1 ? " " : "", argc > 1 ? argv[1] : "");
+}
+
+static int parse_json_mode(const char *s) {
+        if (!s || strcmp(s, "pretty") == 0)
+                return JSON_PRETTY;
+        if (strcmp(s, "short") == 0)
+                return JSON_SHORT;
+        if (strcmp(s, "off") == 0)
+                return JSON_OFF;
+        return _JSON_MODE_INVALID;
+}
+
+static int parse_dim(const char *vn, const char *opt, const char *s, int64_t *ret) {
+        if (parse_int(s, 1, INT_MAX, ret) < 0)
+                return usage_error(vn, "invalid value for %s: '%s' (expected a positive integer)", opt, s);
+        return 0;
+}
+
+/* Handles option c; returns 0, an exit status > 0 for a usage error, or -1 when c is not
+ * an option of these tables (the caller reports it). */
+static int handle_option(int c, const char *vn) {
+        int64_t v;
+        switch (c) {
+        case 'h':
+                arg_help = true;
+                return 0;
+        case ARG_VERSION:
+                arg_version = true;
+                return 0;
+        case ARG_SOCKET:
+                if (!*optarg)
+                        return usage_error(vn, "--socket needs a path");
+                arg_socket = optarg;
+                return 0;
+        case ARG_JSON: {
+                int m = parse_json_mode(optarg);
+                if (m < 0)
+                        return usage_error(vn, "invalid --json mode '%s' (expected pretty, short or off)", optarg);
+                arg_json = (json_mode)m;
+                return 0;
+        }
+        case ARG_NO_LEGEND:
+                arg_legend = false;
+                return 0;
+        case ARG_NO_PROGRESS:
+                arg_progress = false;
+                return 0;
+        case ARG_TIMEOUT: {
+                char *end;
+                errno = 0;
+                double t = strtod(optarg, &end);
+                if (errno || end == optarg || *end || !isfinite(t) || t < 0 || t > 1e7)
+                        return usage_error(vn, "invalid --timeout '%s' (expected seconds, 0 for none)", optarg);
+                arg_timeout_usec = (uint64_t)llround(t * 1e6);
+                if (t > 0 && arg_timeout_usec == 0)
+                        arg_timeout_usec = 1;
+                return 0;
+        }
+        case ARG_LIST_COMMANDS:
+                arg_list_commands = true;
+                return 0;
+        case ARG_LIST_OPTIONS:
+                arg_list_options = true;
+                return 0;
+        case ARG_FRAMES:
+                if (parse_int(optarg, 1, INT_MAX, &v) < 0)
+                        return usage_error(vn, "invalid --frames '%s' (expected a positive integer)", optarg);
+                arg_frames = v;
+                return 0;
+        case ARG_LABEL:
+                arg_label = optarg;
+                return 0;
+        case ARG_WIDTH:
+                return parse_dim(vn, "--width", optarg, &arg_width);
+        case ARG_HEIGHT:
+                return parse_dim(vn, "--height", optarg, &arg_height);
+        case ARG_FPS:
+                return parse_dim(vn, "--fps", optarg, &arg_fps);
+        case ARG_NO_WAIT:
+                arg_no_wait = true;
+                return 0;
+        case ARG_STATE: {
+                static const char *const states[] = { "recording", "complete", "failed", "rejected" };
+                for (size_t i = 0; i < RSD_ARRAY_SIZE(states); i++)
+                        if (strcmp(optarg, states[i]) == 0) {
+                                arg_state = optarg;
+                                return 0;
+                        }
+                return usage_error(vn, "invalid --state '%s' (expected recording, complete, failed or rejected)",
+                                   optarg);
+        }
+        default:
+                return -1;
+        }
+}
+
+/* Parses argv with the global options and the verb's (if any); "+" stops at the first
+ * non-option (the command) in the first pass. */
+static int parse_options(int argc, char **argv, const verb *v, bool stop_at_command) {
+        size_t n = RSD_ARRAY_SIZE(global_options) + (v ? v->n_options : 0);
+        struct option *lo = calloc(n + 1, sizeof(*lo));
+        if (!lo) {
+                fprintf(stderr, "rsdctl: out of memory\n");
+                return EXIT_CONNECT;
+        }
+        size_t k = 0;
+        for (size_t i = 0; i < RSD_ARRAY_SIZE(global_options); i++, k++)
+                lo[k] = (struct option){ global_options[i].name, global_options[i].has_arg, NULL, global_options[i].id };
+        for (size_t i = 0; v && i < v->n_options; i++, k++)
+                lo[k] = (struct option){ v->options[i].name, v->options[i].has_arg, NULL, v->options[i].id };
+
+        const char *vn = v ? v->name : NULL;
+        int r = 0, c;
+        opterr = 0;
+        optind = 0;   /* glibc: full reinitialisation */
+        while ((c = getopt_long(argc, argv, stop_at_command ? "+:h" : ":h", lo, NULL)) >= 0) {
+                if (c == '?') {
+                        if (optopt && optopt < 0x100)
+                                r = usage_error(vn, "invalid option -- '%c'", optopt);
+                        else
+                                r = usage_error(vn, "invalid option '%s'%s", argv[optind - 1],
+                                                optopt ? " (it takes no argument)" : "");
+                        break;
+                }
+                if (c == ':') {
+                        r = usage_error(vn, "option '%s' needs an argument", argv[optind - 1]);
+                        break;
+                }
+                r = handle_option(c, vn);
+                if (r < 0)
+                        r = usage_error(vn, "invalid option '%s'", argv[optind - 1]);
+                if (r != 0)
+                        break;
+        }
+        free(lo);
+        return r;
+}
+
+/* ---- version ---- */
+
+static int do_version(void) {
+        rpc_client *c = NULL;
+        rpc_msg *m = NULL;
+        const char *path = socket_path();
+        char why[600] = "";
+        int r = rpc_connect(path, arg_timeout_usec, &c);
+        if (r < 0)
+                snprintf(why, sizeof(why), "%s", strerror(-r));
+        else {
+                c->timeout_usec = arg_timeout_usec;
+                r = rpc_call(c, "daemon.status", NULL, &m);
+                if (r == RPC_ERR_DAEMON)
+                        snprintf(why, sizeof(why), "%s", c->err_message);
+                else if (r < 0)
+                        snprintf(why, sizeof(why), "%s", c->errmsg);
+        }
+        const cJSON *res = m ? m->result : NULL;
+        if (arg_json) {
+                cJSON *o = cJSON_CreateObject(), *cl = cJSON_AddObjectToObject(o, "rsdctl");
+                cJSON_AddStringToObject(cl, "version", RSD_VERSION);
+                cJSON_AddNumberToObject(cl, "protocol", RSD_PROTOCOL_VERSION);
+                if (res) {
+                        cJSON *d = cJSON_AddObjectToObject(o, "rsdd");
+                        cJSON_AddItemToObject(d, "version", cJSON_Duplicate(cJSON_GetObjectItem(res, "version"), 1));
+                        cJSON_AddItemToObject(d, "protocol", cJSON_Duplicate(cJSON_GetObjectItem(res, "protocol"), 1));
+                        cJSON_AddStringToObject(d, "socket", path);
+                } else
+                        cJSON_AddNullToObject(o, "rsdd");
+                print_json(o);
+                cJSON_Delete(o);
+        } else {
+                printf("rsdctl %s (protocol %d)\n", RSD_VERSION, RSD_PROTOCOL_VERSION);
+                if (res) {
+                        const char *ver = json_str(res, "version");
+                        int64_t proto = json_int(res, "protocol", -1);
+                        char *e = str_escape(ver ? ver : "?");
+                        printf("rsdd %s (protocol %" PRId64 ") at %s\n", e, proto, path);
+                        free(e);
+                        if (proto != RSD_PROTOCOL_VERSION)
+                                fprintf(stderr, "rsdctl: warning: rsdd speaks protocol %" PRId64
+                                                ", rsdctl protocol %d\n", proto, RSD_PROTOCOL_VERSION);
+                } else
+                        printf("rsdd: not reachable at %s: %s\n", path, why);
+        }
+        rpc_msg_free(m);
+        rpc_client_free(c);
+        return EXIT_OK;
+}
+
+/* ---- status ---- */
+
+static int verb_status(_unused_ int argc, _unused_ char **argv) {
+        rpc_client *c = NULL;
+        rpc_msg *m = NULL;
+        int r = connect_daemon(&c, true);
+        if (r != EXIT_OK)
+                return r;
+        r = rpc_call(c, "daemon.status", NULL, &m);
+        if (r != 0) {
+                r = call_failed(c, r);
+                goto finish;
+        }
+        const cJSON *s = m->result;
+        if (arg_json) {
+                print_json(s);
+                goto finish;
+        }
+        char b1[64], b2[64];
+        double up = -1;
+        json_num(s, "uptime_s", &up);
+        const char *ver = json_str(s, "version"), *started = json_str(s, "started_at");
+        kv_print(stdout, 10, "Daemon", "rsdd %s, protocol %" PRId64 ", pid %" PRId64, ver ? ver : "?",
+                 json_int(s, "protocol", -1), json_int(s, "pid", -1));
+        if (up >= 0)
+                kv_print(stdout, 10, "Uptime", "%s%s%s%s", fmt_duration(up, b1, sizeof(b1)), started ? " (since " : "",
+                         started ? fmt_timestamp(started, false, true, b2, sizeof(b2)) : "", started ? ")" : "");
+        if (json_str(s, "database"))
+                kv_print(stdout, 10, "Database", "%s", json_str(s, "database"));
+        kv_print(stdout, 10, "Socket", "%s", json_str(s, "socket") ? json_str(s, "socket") : socket_path());
+
+        const cJSON *cam = cJSON_GetObjectItemCaseSensitive(s, "camera");
+        if (cJSON_IsObject(cam)) {
+                const char *st = json_str(cam, "state"), *model = json_str(cam, "model"),
+                           *serial = json_str(cam, "serial"), *driver = json_str(cam, "driver");
+                const cJSON *streaming = cJSON_GetObjectItemCaseSensitive(cam, "streaming");
+                if (st && strcmp(st, "none") == 0)
+                        kv_print(stdout, 10, "Camera", "none (no camera source)");
+                else
+                        kv_print(stdout, 10, "Camera", "%s%s%s%s%s%s%s%s%s", st ? st : "?", model ? ", " : "",
+                                 model ? model : "", serial ? " " : "", serial ? serial : "", driver ? " (" : "",
+                                 driver ? driver : "", driver ? ")" : "",
+                                 cJSON_IsTrue(streaming) ? ", streaming" : "");
+        }
+        const cJSON *sc = cJSON_GetObjectItemCaseSensitive(s, "scenes"), *it;
+        if (cJSON_IsObject(sc)) {
+                char line[512];
+                int n = snprintf(line, sizeof(line), "%" PRId64, json_int(sc, "total", 0));
+                const char *sep = " (";
+                cJSON_ArrayForEach(it, sc) {
+                        if (!it->string || strcmp(it->string, "total") == 0 || !cJSON_IsNumber(it) || n >= (int)sizeof(line))
+                                continue;
+                        n += snprintf(line + n, sizeof(line) - (size_t)n, "%s%.0f %s", sep, it->valuedouble, it->string);
+                        sep = ", ";
+                }
+                if (strcmp(sep, ", ") == 0 && n < (int)sizeof(line))
+                        snprintf(line + n, sizeof(line) - (size_t)n, ")");
+                kv_print(stdout, 10, "Scenes", "%s", line);
+        }
+        const cJSON *rec = cJSON_GetObjectItemCaseSensitive(s, "recording");
+        if (cJSON_IsObject(rec))
+                kv_print(stdout, 10, "Recording", "scene %" PRId64 ", %" PRId64 "/%" PRId64 " frames",
+                         json_int(rec, "scene_id", -1), json_int(rec, "frames", 0), json_int(rec, "total", 0));
+        else
+                kv_print(stdout, 10, "Recording", "none");
+        const cJSON *jobs = cJSON_GetObjectItemCaseSensitive(s, "jobs");
+        if (cJSON_IsObject(jobs))
+                kv_print(stdout, 10, "Jobs", "%" PRId64 " running, %" PRId64 " queued", json_int(jobs, "running", 0),
+                         json_int(jobs, "queued", 0));
+        if (cJSON_GetObjectItemCaseSensitive(s, "clients"))
+                kv_print(stdout, 10, "Clients", "%" PRId64, json_int(s, "clients", 0));
+finish:
+        rpc_msg_free(m);
+        rpc_client_free(c);
+        return r;
+}
+
+/* ---- device ---- */
+
+static int verb_device_list(_unused_ int argc, _unused_ char **argv) {
+        rpc_client *c = NULL;
+        rpc_msg *m = NULL;
+        table *t = NULL;
+        int r = connect_daemon(&c, false);
+        if (r != EXIT_OK)
+                return r;
+        r = rpc_call(c, "device.list", NULL, &m);
+        if (r != 0) {
+                r = call_failed(c, r);
+                goto finish;
+        }
+        if (arg_json) {
+                print_json(m->result);
+                goto finish;
+        }
+        t = table_new("SERIAL", "MODEL", "DRIVER", "PORT", "ATTACHED", "STREAMING", NULL);
+        if (!t)
+                goto oom;
+        const cJSON *d, *devs = cJSON_GetObjectItemCaseSensitive(m->result, "devices");
+        cJSON_ArrayForEach(d, devs) {
+                if (table_add_json(t, TABLE_STRING, cJSON_GetObjectItemCaseSensitive(d, "serial")) < 0 ||
+                    table_add_json(t, TABLE_STRING, cJSON_GetObjectItemCaseSensitive(d, "model")) < 0 ||
+                    table_add_json(t, TABLE_STRING, cJSON_GetObjectItemCaseSensitive(d, "driver")) < 0 ||
+                    table_add_json(t, TABLE_STRING, cJSON_GetObjectItemCaseSensitive(d, "port")) < 0 ||
+                    table_add_json(t, TABLE_BOOL, cJSON_GetObjectItemCaseSensitive(d, "attached")) < 0 ||
+                    table_add_json(t, TABLE_BOOL, cJSON_GetObjectItemCaseSensitive(d, "streaming")) < 0)
+                        goto oom;
+        }
+        if (table_rows(t) > 0 || arg_legend)
+                if (table_print(t, stdout, arg_legend) < 0)
+                        goto oom;
+        if (arg_legend)
+                printf("\n%zu device%s listed.\n", table_rows(t), table_rows(t) == 1 ? "" : "s");
+        goto finish;
+oom:
+        fprintf(stderr, "rsdctl: out of memory\n");
+        r = EXIT_CONNECT;
+finish:
+        table_free(t);
+        rpc_msg_free(m);
+        rpc_client_free(c);
+        return r;
+}
+
+static void format_usb(int64_t bcd, char *buf, size_t n) {
+        if (bcd <= 0) {
+                snprintf(buf, n, "-");
+                return;
+        }
+        unsigned major = (unsigned)(bcd >> 8) & 0xff, minor = (unsigned)(bcd >> 4) & 0xf, sub = (unsigned)bcd & 0xf;
+        if (sub)
+                snprintf(buf, n, "%x.%x.%x", major, minor, sub);
+        else
+                snprintf(buf, n, "%x.%x", major, minor);
+}
+
+static const char *yes_no(const cJSON *v) {
+        return cJSON_IsBool(v) ? (cJSON_IsTrue(v) ? "yes" : "no") : "-";
+}
+
+static int cmp_int64(const void *a, const void *b) {
+        int64_t x = *(const int64_t *)a, y = *(const int64_t *)b;
+        return x < y ? -1 : x > y;
+}
+
+/* Modes grouped by resolution, with the intrinsics of each resolution. */
+static int print_modes(const cJSON *info) {
+        const cJSON *modes = cJSON_GetObjectItemCaseSensitive(info, "modes");
+        const cJSON *intr = cJSON_GetObjectItemCaseSensitive(info, "intrinsics");
+        int n = cJSON_GetArraySize(modes);
+        if (n <= 0)
+                return 0;
+        table *t = table_new("RESOLUTION", "FPS", "FX", "FY", "CX", "CY", NULL);
+        bool *done = calloc((size_t)n, sizeof(bool));
+        int r = 0;
+        if (!t || !done) {
+                r = -ENOMEM;
+                goto finish;
+        }
+        for (int i = 0; i < n; i++) {
+                if (done[i])
+                        continue;
+                const cJSON *mi = cJSON_GetArrayItem(modes, i);
+                int64_t w = json_int(mi, "width", -1), h = json_int(mi, "height", -1);
+                char res[48], fps[256] = "";
+                int64_t rates[64];
+                size_t n_rates = 0, len = 0;
+                snprintf(res, sizeof(res), "%" PRId64 "x%" PRId64, w, h);
+                for (int j = i; j < n; j++) {
+                        const cJSON *mj = cJSON_GetArrayItem(modes, j);
+                        if (json_int(mj, "width", -2) != w || json_int(mj, "height", -2) != h)
+                                continue;
+                        done[j] = true;
+                        if (n_rates < RSD_ARRAY_SIZE(rates))
+                                rates[n_rates++] = json_int(mj, "fps", 0);
+                }
+                qsort(rates, n_rates, sizeof(rates[0]), cmp_int64);
+                for (size_t j = 0; j < n_rates && len < sizeof(fps); j++)
+                        len += (size_t)snprintf(fps + len, sizeof(fps) - len, "%s%" PRId64, j ? "," : "", rates[j]);
+                const cJSON *k = NULL, *x;
+                cJSON_ArrayForEach(x, intr)
+                        if (json_int(x, "width", -2) == w && json_int(x, "height", -2) == h) {
+                                k = x;
+                                break;
+                        }
+                if (table_add_string(t, res) < 0 || table_add_string(t, fps) < 0 ||
+                    table_add_json(t, TABLE_DOUBLE, cJSON_GetObjectItemCaseSensitive(k, "fx")) < 0 ||
+                    table_add_json(t, TABLE_DOUBLE, cJSON_GetObjectItemCaseSensitive(k, "fy")) < 0 ||
+                    table_add_json(t, TABLE_DOUBLE, cJSON_GetObjectItemCaseSensitive(k, "cx")) < 0 ||
+                    table_add_json(t, TABLE_DOUBLE, cJSON_GetObjectItemCaseSensitive(k, "cy")) < 0) {
+                        r = -ENOMEM;
+                        goto finish;
+                }
+        }
+        putchar('\n');
+        r = table_print(t, stdout, arg_legend);
+finish:
+        free(done);
+        table_free(t);
+        return r;
+}
+
+static int verb_device_info(int argc, char **argv) {
+        rpc_client *c = NULL;
+        rpc_msg *m = NULL;
+        int r = connect_daemon(&c, false);
+        if (r != EXIT_OK)
+                return r;
+        cJSON *params = NULL;
+        if (argc > 0) {
+                params = cJSON_CreateObject();
+                cJSON_AddStringToObject(params, "serial", argv[0]);
+        }
+        r = rpc_call(c, "device.info", params, &m);
+        if (r != 0) {
+                r = call_failed(c, r);
+                goto finish;
+        }
+        const cJSON *d = m->result;
+        if (arg_json) {
+                print_json(d);
+                goto finish;
+        }
+        const int w = 12;
+        char b[64];
+        kv_print(stdout, w, "Serial", "%s", json_str(d, "serial") ? json_str(d, "serial") : "-");
+        kv_print(stdout, w, "Model", "%s", json_str(d, "model") ? json_str(d, "model") : "-");
+        kv_print(stdout, w, "Firmware", "%s", json_str(d, "firmware") ? json_str(d, "firmware") : "-");
+        kv_print(stdout, w, "Driver", "%s", json_str(d, "driver") ? json_str(d, "driver") : "-");
+        kv_print(stdout, w, "Port", "%s", json_str(d, "port") ? json_str(d, "port") : "-");
+        format_usb(json_int(d, "usb_bcd", 0), b, sizeof(b));
+        kv_print(stdout, w, "USB", "%s", b);
+        kv_print(stdout, w, "Attached", "%s", yes_no(cJSON_GetObjectItemCaseSensitive(d, "attached")));
+        kv_print(stdout, w, "Streaming", "%s", yes_no(cJSON_GetObjectItemCaseSensitive(d, "streaming")));
+        double v;
+        if (json_num(d, "baseline_m", &v))
+                kv_print(stdout, w, "Baseline", "%.1f mm", v * 1000.0);
+        if (json_num(d, "depth_scale", &v))
+                kv_print(stdout, w, "Depth scale", "%g mm per unit", v * 1000.0);
+        const cJSON *cal = cJSON_GetObjectItemCaseSensitive(d, "calibration_default");
+        if (cJSON_IsBool(cal))
+                kv_print(stdout, w, "Calibration", "%s",
+                         cJSON_IsTrue(cal) ? "per-model defaults (not read from the unit)" : "read from the unit");
+        const cJSON *dm = cJSON_GetObjectItemCaseSensitive(d, "default_mode");
+        if (cJSON_IsObject(dm))
+                kv_print(stdout, w, "Default mode", "%" PRId64 "x%" PRId64 " @ %" PRId64 " fps", json_int(dm, "width", 0),
+                         json_int(dm, "height", 0), json_int(dm, "fps", 0));
+        const cJSON *ctl = cJSON_GetObjectItemCaseSensitive(d, "controls");
+        if (cJSON_IsObject(ctl))
+                kv_print(stdout, w, "Controls",
+                         "emitter %s, laser %" PRId64 " mW, exposure %" PRId64 " us, gain %" PRId64,
+                         cJSON_IsTrue(cJSON_GetObjectItemCaseSensitive(ctl, "emitter_on")) ? "on" : "off",
+                         json_int(ctl, "laser_power_mw", 0), json_int(ctl, "exposure_us", 0), json_int(ctl, "gain", 0));
+        if (print_modes(d) < 0) {
+                fprintf(stderr, "rsdctl: out of memory\n");
+                r = EXIT_CONNECT;
+        }
+finish:
+        rpc_msg_free(m);
+        rpc_client_free(c);
+        return r;
+}
+
+/* ---- monitor ---- */
+
+static void print_event(const rpc_msg *m) {
+        const cJSON *p = m->params;
+        char ts[32], line[1024], b[32], b2[32];
+        struct timespec now;
+        clock_gettime(CLOCK_REALTIME, &now);
+        struct tm tm;
+        localtime_r(&now.tv_sec, &tm);
+        size_t k = strftime(ts, sizeof(ts), "%H:%M:%S", &tm);
+        snprintf(ts + k, sizeof(ts) - k, ".%03ld", now.tv_nsec / 1000000);
+
+        if (strcmp(m->method, "scene.progress") == 0) {
+                double fps = 0, eta = -1, el = -1;
+                json_num(p, "fps", &fps);
+                json_num(p, "eta_s", &eta);
+                json_num(p, "elapsed_s", &el);
+                snprintf(line, sizeof(line),
+                         "scene %" PRId64 ": %" PRId64 "/%" PRId64 " frames, %" PRId64 " dropped, %" PRId64
+                         " flagged, %.1f fps, %s elapsed, ETA %s",
+                         json_int(p, "scene_id", -1), json_int(p, "frames", 0), json_int(p, "total", 0),
+                         json_int(p, "dropped", 0), json_int(p, "flagged", 0), fps, fmt_duration(el, b, sizeof(b)),
+                         fmt_duration(eta, b2, sizeof(b2)));
+        } else if (strcmp(m->method, "scene.state") == 0) {
+                const char *st = json_str(p, "state"), *reason = json_str(p, "reason");
+                snprintf(line, sizeof(line), "scene %" PRId64 ": %s%s%s%s", json_int(p, "scene_id", -1),
+                         st ? st : "?", reason ? " (" : "", reason ? reason : "", reason ? ")" : "");
+        } else if (strcmp(m->method, "camera.state") == 0) {
+                const char *st = json_str(p, "state"), *model = json_str(p, "model"), *serial = json_str(p, "serial");
+                snprintf(line, sizeof(line), "camera %s%s%s%s%s", st ? st : "?", model ? ": " : "",
+                         model ? model : "", serial ? " " : "", serial ? serial : "");
+        } else {
+                char *s = p ? cJSON_PrintUnformatted(p) : NULL;
+                snprintf(line, sizeof(line), "%s", s ? s : "");
+                free(s);
+        }
+        char *e = str_escape(line), *me = str_escape(m->method);
+        printf("%s %-15s %s\n", ts, me ? me : "", e ? e : "");
+        free(e);
+        free(me);
+}
+
+static int verb_monitor(int argc, char **argv) {
+        rpc_client *c = NULL;
+        rpc_msg *m = NULL;
+        int r = connect_daemon(&c, false);
+        if (r != EXIT_OK)
+                return r;
+        cJSON *params = NULL;
+        if (argc > 0) {
+                params = cJSON_CreateObject();
+                cJSON *topics = cJSON_AddArrayToObject(params, "topics");
+                for (int i = 0; i < argc; i++)
+                        cJSON_AddItemToArray(topics, cJSON_CreateString(argv[i]));
+        }
+        static const int sigs[] = { SIGINT, SIGTERM };
+        trap_signals(c, sigs, RSD_ARRAY_SIZE(sigs));
+        r = rpc_call(c, "events.subscribe", params, &m);
+        if (r != 0) {
+                r = call_failed(c, r);
+                goto finish;
+        }
+        if (!arg_json && isatty(STDERR_FILENO)) {
+                char topics[256] = "";
+                size_t len = 0;
+                const cJSON *t;
+                cJSON_ArrayForEach(t, cJSON_GetObjectItemCaseSensitive(m->result, "topics"))
+                        if (cJSON_IsString(t) && len < sizeof(topics))
+                                len += (size_t)snprintf(topics + len, sizeof(topics) - len, "%s%s", len ? ", " : "",
+                                                        t->valuestring);
+                char *e = str_escape(topics);
+                fprintf(stderr, "Monitoring %s events of rsdd at %s; press Ctrl-C to stop.\n", e ? e : "",
+                        socket_path());
+                free(e);
+        }
+        m = rpc_msg_free(m);
+        for (;;) {
+                if (got_signal)
+                        break;
+                r = rpc_next_notification(c, true, &m);
+                if (r == -EINTR)
+                        continue;
+                if (r == -ECONNRESET) {
+                        fprintf(stderr, "rsdctl: %s\n", c->errmsg);
+                        r = EXIT_OK;
+                        break;
+                }
+                if (r < 0) {
+                        r = call_failed(c, r);
+                        goto finish;
+                }
+                if (arg_json) {
+                        cJSON_DeleteItemFromObjectCaseSensitive(m->json, "jsonrpc");
+                        char *s = cJSON_PrintUnformatted(m->json);
+                        if (s)
+                                puts(s);
+                        free(s);
+                } else
+                        print_event(m);
+                fflush(stdout);
+                m = rpc_msg_free(m);
+        }
+        r = EXIT_OK;
+finish:
+        rpc_msg_free(m);
+        rpc_client_free(c);
+        return r;
+}
+
+/* ---- main ---- */
+
+int main(int argc, char **argv) {
+        /* For display widths only (output passes the daemon's UTF-8 through): fall back
+         * to C.UTF-8 when the environment's locale is not UTF-8. */
+        setlocale(LC_CTYPE, "");
+        if (strcmp(nl_langinfo(CODESET), "UTF-8") != 0)
+                setlocale(LC_CTYPE, "C.UTF-8");
+
+        int r = parse_options(argc, argv, NULL, true);
+        if (r != 0)
+                return r;
+        if (arg_list_commands) {
+                for (size_t i = 0; i < RSD_ARRAY_SIZE(verbs); i++)
+                        puts(verbs[i].name);
+                return EXIT_OK;
+        }
+        int rest_argc = argc - optind;
+        char **rest = argv + optind;
+        const verb *v;
+        int consumed = 0;
+        if (rest_argc == 0) {
+                if (arg_help) {
+                        help_main();
+                        return EXIT_OK;
+                }
+                if (arg_list_options) {
+                        list_option_names(global_options, RSD_ARRAY_SIZE(global_options));
+                        return EXIT_OK;
+                }
+                if (arg_version)
+                        return do_version();
+                fprintf(stderr, "Usage: rsdctl [OPTIONS...] COMMAND [ARGS...]\n\nCommands:\n");
+                print_commands(stderr, NULL);
+                return usage_error(NULL, "no command given");
+        } else {
+                v = find_verb(rest_argc, rest, &consumed);
+                if (!v) {
+                        if (is_group(rest[0])) {
+                                if (arg_help || (rest_argc > 1 && strcmp(rest[1], "--help") == 0)) {
+                                        help_group(rest[0]);
+                                        return EXIT_OK;
+                                }
+                                if (rest_argc > 1 && rest[1][0] != '-')
+                                        usage_error(rest[0], "unknown command '%s %s'", rest[0], rest[1]);
+                                else
+                                        usage_error(rest[0], "'%s' needs a subcommand", rest[0]);
+                                fprintf(stderr, "\n%s subcommands:\n", rest[0]);
+                                print_commands(stderr, rest[0]);
+                                return EXIT_USAGE;
+                        }
+                        return usage_error(NULL, "unknown command '%s'", rest[0]);
+                }
+        }
+
+        /* Second pass: the command's arguments with the global and the command's options.
+         * argv[0] of the sub-vector is a placeholder that getopt skips. */
+        int sub_argc = rest_argc - consumed + 1;
+        char **sub = calloc((size_t)sub_argc + 1, sizeof(char *));
+        if (!sub) {
+                fprintf(stderr, "rsdctl: out of memory\n");
+                return EXIT_CONNECT;
+        }
+        sub[0] = argv[0];
+        for (int i = 1; i < sub_argc; i++)
+                sub[i] = rest[consumed + i - 1];
+        r = parse_options(sub_argc, sub, v, false);
+        if (r != 0)
+                goto finish;
+        if (arg_list_options) {
+                list_option_names(global_options, RSD_ARRAY_SIZE(global_options));
+                list_option_names(v->options, v->n_options);
+                goto finish;
+        }
+        if (arg_help) {
+                help_verb(v);
+                goto finish;
+        }
+        if (arg_version) {
+                r = do_version();
+                goto finish;
+        }
+        unsigned nargs = (unsigned)(sub_argc - optind);
+        if (nargs < v->min_args || nargs > v->max_args) {
+                if (v->max_args == 0)
+                        r = usage_error(v->name, "'%s' takes no arguments", v->name);
+                else if (nargs < v->min_args)
+                        r = usage_error(v->name, "'%s' needs %s", v->name, v->args);
+                else
+                        r = usage_error(v->name, "too many arguments for '%s' (expected %s)", v->name, v->args);
+                goto finish;
+        }
+        r = v->run((int)nargs, sub + optind);
+        if (fflush(stdout) != 0 || ferror(stdout)) {
+                fprintf(stderr, "rsdctl: cannot write to stdout: %s\n", strerror(errno));
+                if (r == EXIT_OK)
+                        r = EXIT_CONNECT;
+        }
+finish:
+        free(sub);
+        return r;
+}

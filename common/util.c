@@ -1,0 +1,135 @@
+#include "common/util.h"
+
+#include <errno.h>
+#include <fcntl.h>
+#include <limits.h>
+#include <math.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+#include <sys/stat.h>
+#include <time.h>
+#include <unistd.h>
+
+uint64_t rsd_now_usec(void) {
+        struct timespec ts;
+        clock_gettime(CLOCK_MONOTONIC, &ts);
+        return (uint64_t)ts.tv_sec * 1000000u + (uint64_t)ts.tv_nsec / 1000u;
+}
+
+double rsd_wall_time(void) {
+        struct timespec ts;
+        clock_gettime(CLOCK_REALTIME, &ts);
+        return (double)ts.tv_sec + ts.tv_nsec * 1e-9;
+}
+
+void rsd_format_iso8601(double t, char *buf, size_t n) {
+        time_t sec = (time_t)t;
+        struct tm tm;
+        gmtime_r(&sec, &tm);
+        int ms = (int)((t - (double)sec) * 1000.0);
+        if (ms < 0) ms = 0;
+        if (ms > 999) ms = 999;
+        snprintf(buf, n, "%04d-%02d-%02dT%02d:%02d:%02d.%03dZ", tm.tm_year + 1900, tm.tm_mon + 1,
+                 tm.tm_mday, tm.tm_hour, tm.tm_min, tm.tm_sec, ms);
+}
+
+int rsd_write_file_atomic(const char *path, const void *data, size_t len) {
+        char *tmp = NULL;
+        if (asprintf(&tmp, "%s.tmp.%d", path, (int)getpid()) < 0)
+                return -ENOMEM;
+        int fd = open(tmp, O_WRONLY | O_CREAT | O_TRUNC | O_CLOEXEC, 0644);
+        if (fd < 0) {
+                int r = -errno;
+                free(tmp);
+                return r;
+        }
+        const char *p = data;
+        size_t left = len;
+        int r = 0;
+        while (left > 0) {
+                ssize_t w = write(fd, p, left);
+                if (w < 0) {
+                        if (errno == EINTR)
+                                continue;
+                        r = -errno;
+                        break;
+                }
+                p += w;
+                left -= (size_t)w;
+        }
+        if (r == 0 && fsync(fd) < 0)
+                r = -errno;
+        if (close(fd) < 0 && r == 0)
+                r = -errno;
+        if (r == 0 && rename(tmp, path) < 0)
+                r = -errno;
+        if (r < 0)
+                unlink(tmp);
+        free(tmp);
+        return r;
+}
+
+int rsd_mkdir_p(const char *path, unsigned mode) {
+        char buf[PATH_MAX];
+        size_t n = strlen(path);
+        if (n == 0 || n >= sizeof(buf))
+                return -ENAMETOOLONG;
+        memcpy(buf, path, n + 1);
+        for (char *p = buf + 1; *p; p++) {
+                if (*p != '/')
+                        continue;
+                *p = 0;
+                if (mkdir(buf, mode) < 0 && errno != EEXIST)
+                        return -errno;
+                *p = '/';
+        }
+        if (mkdir(buf, mode) < 0 && errno != EEXIST)
+                return -errno;
+        return 0;
+}
+
+uint64_t rsd_hash64(uint64_t x) {
+        x += 0x9e3779b97f4a7c15ull;
+        x = (x ^ (x >> 30)) * 0xbf58476d1ce4e5b9ull;
+        x = (x ^ (x >> 27)) * 0x94d049bb133111ebull;
+        return x ^ (x >> 31);
+}
+
+void rsd_rng_seed(rsd_rng *r, uint64_t seed) {
+        uint64_t x = seed;
+        for (int i = 0; i < 4; i++) {
+                x += 0x9e3779b97f4a7c15ull;
+                r->s[i] = rsd_hash64(x);
+        }
+}
+
+static inline uint64_t rotl(uint64_t x, int k) {
+        return (x << k) | (x >> (64 - k));
+}
+
+uint64_t rsd_rng_next(rsd_rng *r) {
+        uint64_t *s = r->s;
+        uint64_t result = rotl(s[1] * 5, 7) * 9;
+        uint64_t t = s[1] << 17;
+        s[2] ^= s[0];
+        s[3] ^= s[1];
+        s[1] ^= s[2];
+        s[0] ^= s[3];
+        s[2] ^= t;
+        s[3] = rotl(s[3], 45);
+        return result;
+}
+
+double rsd_rng_uniform(rsd_rng *r) {
+        return (double)(rsd_rng_next(r) >> 11) * 0x1.0p-53;
+}
+
+double rsd_rng_gauss(rsd_rng *r) {
+        /* Box–Muller; one of the pair is discarded, which keeps the state small and the
+         * stream position a pure function of the draw count. */
+        double u1 = rsd_rng_uniform(r), u2 = rsd_rng_uniform(r);
+        if (u1 < 1e-300)
+                u1 = 1e-300;
+        return sqrt(-2.0 * log(u1)) * cos(2.0 * M_PI * u2);
+}

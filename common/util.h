@@ -1,0 +1,28 @@
+/* Small helpers with no better home. */
+#pragma once
+#include <stddef.h>
+#include <stdint.h>
+
+/* Monotonic and wall-clock time. */
+uint64_t rsd_now_usec(void);        /* CLOCK_MONOTONIC */
+double rsd_wall_time(void);         /* seconds since the epoch, CLOCK_REALTIME */
+/* ISO 8601 UTC with milliseconds, "2026-12-12T23:16:38.123Z". buf >= 32. */
+void rsd_format_iso8601(double t, char *buf, size_t n);
+
+/* Write a whole buffer to path atomically: temp file, fsync, rename. */
+int rsd_write_file_atomic(const char *path, const void *data, size_t len);
+/* mkdir -p with mode. */
+int rsd_mkdir_p(const char *path, unsigned mode);
+
+/* Deterministic PRNG (xoshiro256**), seeded through splitmix64. */
+typedef struct rsd_rng { uint64_t s[4]; } rsd_rng;
+void rsd_rng_seed(rsd_rng *r, uint64_t seed);
+uint64_t rsd_rng_next(rsd_rng *r);
+double rsd_rng_uniform(rsd_rng *r);          /* [0, 1) */
+double rsd_rng_gauss(rsd_rng *r);            /* N(0, 1) */
+uint64_t rsd_hash64(uint64_t x);             /* splitmix64 finaliser */
+
+#define RSD_ARRAY_SIZE(a) (sizeof(a) / sizeof((a)[0]))
+#define RSD_MIN(a, b) ((a) < (b) ? (a) : (b))
+#define RSD_MAX(a, b) ((a) > (b) ? (a) : (b))
+#define RSD_CLAMP(x, lo, hi) ((x) < (lo) ? (lo) : (x) > (hi) ? (hi) : (x))

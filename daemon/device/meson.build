@@ -1,0 +1,1 @@
+device_sources = files('camera.c', 'sim.c', 'sim_scene.c')

@@ -1,0 +1,107 @@
+// OpenCV shim: the only C++ file. Plain buffers in, plain buffers out, no exceptions out.
+#include "daemon/image/image.h"
+
+#include <cerrno>
+#include <cstdlib>
+#include <cstring>
+#include <vector>
+
+#include <opencv2/core.hpp>
+#include <opencv2/imgcodecs.hpp>
+#include <opencv2/imgproc.hpp>
+
+static int to_malloc(const std::vector<uchar> &v, uint8_t **ret, size_t *ret_len) {
+        uint8_t *p = static_cast<uint8_t *>(std::malloc(v.size() ? v.size() : 1));
+        if (!p)
+                return -ENOMEM;
+        std::memcpy(p, v.data(), v.size());
+        *ret = p;
+        *ret_len = v.size();
+        return 0;
+}
+
+static int encode(const cv::Mat &m, int level, uint8_t **ret, size_t *ret_len) {
+        std::vector<uchar> out;
+        std::vector<int> params = {cv::IMWRITE_PNG_COMPRESSION, level < 0 ? 1 : level > 9 ? 9 : level};
+        if (!cv::imencode(".png", m, out, params))
+                return -EIO;
+        return to_malloc(out, ret, ret_len);
+}
+
+extern "C" int rsd_png_encode_gray16(const uint16_t *data, int width, int height, int level,
+                                     uint8_t **ret, size_t *ret_len) {
+        if (!data || width <= 0 || height <= 0)
+                return -EINVAL;
+        try {
+                cv::Mat m(height, width, CV_16UC1, const_cast<uint16_t *>(data));
+                return encode(m, level, ret, ret_len);
+        } catch (const cv::Exception &) {
+                return -EIO;
+        } catch (const std::bad_alloc &) {
+                return -ENOMEM;
+        }
+}
+
+extern "C" int rsd_png_encode_rgb8(const uint8_t *rgb, int width, int height, int level,
+                                   uint8_t **ret, size_t *ret_len) {
+        if (!rgb || width <= 0 || height <= 0)
+                return -EINVAL;
+        try {
+                cv::Mat m(height, width, CV_8UC3, const_cast<uint8_t *>(rgb)), bgr;
+                cv::cvtColor(m, bgr, cv::COLOR_RGB2BGR);   // OpenCV writes BGR
+                return encode(bgr, level, ret, ret_len);
+        } catch (const cv::Exception &) {
+                return -EIO;
+        } catch (const std::bad_alloc &) {
+                return -ENOMEM;
+        }
+}
+
+extern "C" int rsd_png_decode(const uint8_t *buf, size_t len, int *ret_width, int *ret_height,
+                              int *ret_channels, int *ret_bits, void **ret) {
+        static const uint8_t sig[8] = {0x89, 'P', 'N', 'G', '\r', '\n', 0x1a, '\n'};
+        if (!buf || len < 8 || std::memcmp(buf, sig, 8) != 0)
+                return -EBADMSG;
+        try {
+                cv::Mat in(1, (int)len, CV_8UC1, const_cast<uint8_t *>(buf));
+                cv::Mat m = cv::imdecode(in, cv::IMREAD_UNCHANGED);
+                if (m.empty())
+                        return -EBADMSG;
+                cv::Mat out;
+                int channels, bits;
+                if (m.channels() == 1) {
+                        channels = 1;
+                        bits = 16;
+                        if (m.depth() == CV_16U)
+                                out = m;
+                        else
+                                m.convertTo(out, CV_16U);
+                } else {
+                        channels = 3;
+                        bits = 8;
+                        cv::Mat m8;
+                        if (m.depth() != CV_8U)
+                                m.convertTo(m8, CV_8U, 1.0 / 257.0);
+                        else
+                                m8 = m;
+                        cv::cvtColor(m8, out, m8.channels() == 4 ? cv::COLOR_BGRA2RGB : cv::COLOR_BGR2RGB);
+                }
+                if (!out.isContinuous())
+                        out = out.clone();
+                size_t n = out.total() * out.elemSize();
+                void *p = std::malloc(n ? n : 1);
+                if (!p)
+                        return -ENOMEM;
+                std::memcpy(p, out.data, n);
+                *ret_width = out.cols;
+                *ret_height = out.rows;
+                *ret_channels = channels;
+                *ret_bits = bits;
+                *ret = p;
+                return 0;
+        } catch (const cv::Exception &) {
+                return -EBADMSG;
+        } catch (const std::bad_alloc &) {
+                return -ENOMEM;
+        }
+}

@@ -1,0 +1,19 @@
+subdir('device')
+
+# Everything of rsdd but main(), so unit tests link the same code.
+rsdd_lib = static_library('rsdd-core',
+  'daemon.c', 'server.c', 'rpc.c', 'notify.c',
+  'store/store.c',
+  'scene/recorder.c',
+  'image/image.cpp',
+  device_sources,
+  schema_c,
+  include_directories : inc,
+  dependencies : [rsd_common_dep, uv_dep, sqlite_dep, opencv_dep, m_dep, thread_dep])
+rsdd_dep = declare_dependency(link_with : rsdd_lib, include_directories : inc,
+  dependencies : [rsd_common_dep, uv_dep, sqlite_dep, m_dep, thread_dep])
+
+rsdd = executable('rsdd', 'main.c',
+  dependencies : [rsdd_dep, usb_dep],
+  install : true,
+  install_dir : get_option('bindir'))

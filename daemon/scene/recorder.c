@@ -1,0 +1,392 @@
+#include "daemon/scene/recorder.h"
+
+#include <errno.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+
+#include "common/log.h"
+#include "common/util.h"
+#include "daemon/image/image.h"
+
+/* Encodes in flight at once. A frame arriving while all are busy is dropped and counted:
+ * a camera does not wait either. */
+#define MAX_IN_FLIGHT 6
+/* The live motion preview compares against the per-pixel median of the first frames. */
+#define PREVIEW_REF_FRAMES 3
+/* The thesis code's rule (see consolidation): a pixel moved if its mean absolute RGB
+ * difference is >= 102/255; a frame moved if more than 0.02% of its pixels did. */
+#define MOTION_THRESHOLD 102
+#define MOTION_MAX_FRACTION 0.0002
+#define PNG_LEVEL 1              /* depth noise barely compresses; favour speed */
+#define PROGRESS_INTERVAL_USEC 100000
+
+typedef struct encode_job {
+        uv_work_t work;
+        rsd_recorder *rec;
+        int index;
+        uint64_t sequence;
+        double timestamp_ms;
+        uint32_t flags;
+        double motion;
+        bool flagged;
+        int width, height;
+        uint16_t *depth;
+        uint8_t *color;
+        uint8_t *depth_png, *color_png;
+        size_t depth_len, color_len;
+        int err;
+} encode_job;
+
+struct rsd_recorder {
+        rsd_daemon *d;
+        int64_t scene_id;
+        int total, accepted, stored, dropped, flagged, in_flight;
+        bool finished;
+        int width, height;
+        uint64_t start_usec, last_progress_usec;
+        uint8_t *ref;
+        encode_job *held[PREVIEW_REF_FRAMES];
+        int n_held;
+};
+
+double rsd_motion_fraction(const uint8_t *rgb, const uint8_t *ref, int n, int threshold) {
+        if (n <= 0)
+                return 0;
+        int moved = 0, t3 = threshold * 3;
+        for (int i = 0; i < n; i++) {
+                const uint8_t *a = rgb + 3 * i, *b = ref + 3 * i;
+                int s = abs(a[0] - b[0]) + abs(a[1] - b[1]) + abs(a[2] - b[2]);
+                moved += s >= t3;   /* mean over channels >= threshold */
+        }
+        return (double)moved / n;
+}
+
+static void job_free(encode_job *j) {
+        if (!j)
+                return;
+        free(j->depth);
+        free(j->color);
+        free(j->depth_png);
+        free(j->color_png);
+        free(j);
+}
+
+static void recorder_free_if_idle(rsd_recorder *r) {
+        if (!r->finished || r->in_flight > 0)
+                return;
+        free(r->ref);
+        free(r);
+}
+
+static void emit_progress(rsd_recorder *r) {
+        double elapsed = (double)(rsd_now_usec() - r->start_usec) / 1e6;
+        cJSON *p = cJSON_CreateObject();
+        if (!p)
+                return;
+        cJSON_AddNumberToObject(p, "scene_id", (double)r->scene_id);
+        cJSON_AddNumberToObject(p, "frames", r->stored);
+        cJSON_AddNumberToObject(p, "total", r->total);
+        cJSON_AddNumberToObject(p, "dropped", r->dropped);
+        cJSON_AddNumberToObject(p, "flagged", r->flagged);
+        cJSON_AddNumberToObject(p, "elapsed_s", elapsed);
+        double fps = elapsed > 0 ? r->stored / elapsed : 0;
+        cJSON_AddNumberToObject(p, "fps", fps);
+        if (fps > 0)
+                cJSON_AddNumberToObject(p, "eta_s", (r->total - r->stored) / fps);
+        else
+                cJSON_AddNullToObject(p, "eta_s");
+        rsd_daemon_emit(r->d, RSD_TOPIC_SCENE, "scene.progress", p);
+}
+
+static void emit_state(rsd_daemon *d, int64_t scene_id, const char *state, const char *reason) {
+        cJSON *p = cJSON_CreateObject();
+        if (!p)
+                return;
+        cJSON_AddNumberToObject(p, "scene_id", (double)scene_id);
+        cJSON_AddStringToObject(p, "state", state);
+        if (reason)
+                cJSON_AddStringToObject(p, "reason", reason);
+        else
+                cJSON_AddNullToObject(p, "reason");
+        rsd_daemon_emit(d, RSD_TOPIC_SCENE, "scene.state", p);
+}
+
+/* Decides the outcome once; frames still encoding are discarded when they return.
+ * Never frees r: every entry point (frame, encode done, event, abort) ends with
+ * recorder_free_if_idle(), so r is valid for the whole of each. */
+static void recorder_finish(rsd_recorder *r, const char *state, const char *reason) {
+        if (r->finished)
+                return;
+        rsd_daemon *d = r->d;
+        r->finished = true;
+        if (d->camera)
+                d->camera->ops->stop(d->camera);
+        for (int i = 0; i < r->n_held; i++) {
+                job_free(r->held[i]);
+                r->in_flight--;
+        }
+        r->n_held = 0;
+        char why[512];
+        int k = rsd_store_scene_finish(d->store, r->scene_id, state, reason, r->dropped);
+        if (k < 0) {
+                /* The row stays 'recording'; the next start marks it failed. */
+                log_error_errno(k, "scene %lld: cannot record its end (%s): %s", (long long)r->scene_id,
+                                state, rsd_store_errmsg(d->store));
+                snprintf(why, sizeof(why), "storage: cannot record the end of the scene: %s",
+                         rsd_store_errmsg(d->store));
+                state = "failed";
+                reason = why;
+        }
+        if (strcmp(state, "complete") == 0)
+                log_info("scene %lld: complete, %d frames (%d dropped, %d flagged by the motion preview)",
+                         (long long)r->scene_id, r->stored, r->dropped, r->flagged);
+        else
+                log_warning("scene %lld: %s: %s", (long long)r->scene_id, state, reason ? reason : "");
+        emit_progress(r);
+        emit_state(d, r->scene_id, state, reason);
+        d->recorder = NULL;
+        rsd_daemon_status_changed(d);
+        /* r itself goes when its last encode returns: see recorder_free_if_idle(). */
+}
+
+static void encode_work(uv_work_t *w) {
+        encode_job *j = w->data;
+        j->err = rsd_png_encode_gray16(j->depth, j->width, j->height, PNG_LEVEL, &j->depth_png,
+                                       &j->depth_len);
+        if (j->err == 0 && j->color)
+                j->err = rsd_png_encode_rgb8(j->color, j->width, j->height, PNG_LEVEL, &j->color_png,
+                                             &j->color_len);
+}
+
+static void encode_done(uv_work_t *w, int status) {
+        encode_job *j = w->data;
+        rsd_recorder *r = j->rec;
+        if (!r->finished) {
+                if (j->err < 0 || status < 0) {
+                        char why[128];
+                        snprintf(why, sizeof(why), "encoding frame %d failed: %s", j->index,
+                                 strerror(-(j->err < 0 ? j->err : EIO)));
+                        recorder_finish(r, "failed", why);
+                } else {
+                        rsd_stored_frame f = {
+                                .index = j->index, .sequence = j->sequence, .timestamp_ms = j->timestamp_ms,
+                                .depth_png = j->depth_png, .depth_len = j->depth_len,
+                                .color_png = j->color_png, .color_len = j->color_len,
+                                .flags = j->flags, .motion_preview = j->motion,
+                        };
+                        int k = rsd_store_frame_add(r->d->store, r->scene_id, &f, j->flagged);
+                        if (k < 0) {
+                                char why[400];
+                                snprintf(why, sizeof(why), "storage: frame %d could not be stored: %s",
+                                         j->index, rsd_store_errmsg(r->d->store));
+                                recorder_finish(r, "failed", why);
+                        } else {
+                                r->stored++;
+                                r->flagged += j->flagged;
+                                uint64_t now = rsd_now_usec();
+                                if (r->stored == r->total)
+                                        recorder_finish(r, "complete", NULL);
+                                else if (now - r->last_progress_usec >= PROGRESS_INTERVAL_USEC) {
+                                        r->last_progress_usec = now;
+                                        emit_progress(r);
+                                }
+                        }
+                }
+        }
+        r->in_flight--;
+        job_free(j);
+        recorder_free_if_idle(r);
+}
+
+static void queue_job(rsd_recorder *r, encode_job *j) {
+        j->work.data = j;
+        int k = uv_queue_work(r->d->loop, &j->work, encode_work, encode_done);
+        if (k < 0) {
+                job_free(j);
+                r->in_flight--;
+                recorder_finish(r, "failed", "cannot queue frame encoding");
+        }
+}
+
+static void score(rsd_recorder *r, encode_job *j) {
+        if (!j->color) {
+                j->motion = -1;
+                return;
+        }
+        j->motion = rsd_motion_fraction(j->color, r->ref, r->width * r->height, MOTION_THRESHOLD);
+        j->flagged = j->motion > MOTION_MAX_FRACTION;
+        if (j->flagged)
+                j->flags |= 2u;
+}
+
+static int median3(int a, int b, int c) {
+        if (a > b) { int t = a; a = b; b = t; }
+        if (b > c) b = c;
+        return a > b ? a : b;
+}
+
+/* The reference is the per-pixel median of the first PREVIEW_REF_FRAMES frames, so
+ * one disturbed frame among them does not poison it. */
+static int build_reference(rsd_recorder *r) {
+        size_t n = (size_t)r->width * r->height * 3;
+        r->ref = malloc(n);
+        if (!r->ref)
+                return -ENOMEM;
+        for (size_t i = 0; i < n; i++)
+                r->ref[i] = (uint8_t)median3(r->held[0]->color[i], r->held[1]->color[i], r->held[2]->color[i]);
+        return 0;
+}
+
+static void recorder_take_frame(rsd_recorder *r, const rsd_frame *f);
+
+void rsd_recorder_on_frame(rsd_daemon *d, const rsd_frame *f) {
+        rsd_recorder *r = d->recorder;
+        if (!r || r->finished || r->accepted >= r->total)
+                return;
+        recorder_take_frame(r, f);
+        recorder_free_if_idle(r);
+}
+
+static void recorder_take_frame(rsd_recorder *r, const rsd_frame *f) {
+        rsd_daemon *d = r->d;
+        if (f->width != r->width || f->height != r->height) {
+                recorder_finish(r, "failed", "the camera delivered a frame of the wrong size");
+                return;
+        }
+        if (r->in_flight >= MAX_IN_FLIGHT) {
+                r->dropped++;
+                return;
+        }
+        size_t npx = (size_t)f->width * f->height;
+        encode_job *j = calloc(1, sizeof(*j));
+        if (j) {
+                j->depth = malloc(npx * 2);
+                j->color = f->color ? malloc(npx * 3) : NULL;
+        }
+        if (!j || !j->depth || (f->color && !j->color)) {
+                job_free(j);
+                r->dropped++;
+                log_warning("scene %lld: out of memory, frame dropped", (long long)r->scene_id);
+                return;
+        }
+        memcpy(j->depth, f->depth, npx * 2);
+        if (f->color)
+                memcpy(j->color, f->color, npx * 3);
+        j->rec = r;
+        j->index = r->accepted++;
+        j->sequence = f->sequence;
+        j->timestamp_ms = f->timestamp_ms;
+        j->flags = f->flags & RSD_FRAME_FLAG_DISTURBED;
+        j->width = f->width;
+        j->height = f->height;
+        j->motion = -1;
+        r->in_flight++;
+        if (r->accepted >= r->total && d->camera)
+                d->camera->ops->stop(d->camera);   /* enough frames; the rest is encoding */
+
+        if (!f->color) {
+                queue_job(r, j);
+        } else if (r->ref) {
+                score(r, j);
+                queue_job(r, j);
+        } else {
+                r->held[r->n_held++] = j;
+                if (r->n_held == PREVIEW_REF_FRAMES || r->accepted >= r->total) {
+                        bool have_ref = r->n_held == PREVIEW_REF_FRAMES && build_reference(r) == 0;
+                        int n = r->n_held;
+                        r->n_held = 0;
+                        for (int i = 0; i < n; i++) {
+                                if (r->finished) {   /* a queueing failure ended it */
+                                        job_free(r->held[i]);
+                                        r->in_flight--;
+                                        continue;
+                                }
+                                if (have_ref)
+                                        score(r, r->held[i]);
+                                queue_job(r, r->held[i]);
+                        }
+                }
+        }
+}
+
+int rsd_recorder_start(rsd_daemon *d, const rsd_record_params *p, int64_t *ret_scene_id) {
+        rsd_camera *cam = d->camera;
+        if (!cam || !cam->ops->is_attached(cam))
+                return -ENODEV;
+        if (d->recorder)
+                return -EBUSY;
+        int k = 0;
+        if (!d->camera_db_id && (k = rsd_daemon_register_camera(d)) < 0)
+                return k;
+        rsd_camera_info info;
+        rsd_intrinsics intr;
+        rsd_camera_controls ctl = {0};
+        if ((k = cam->ops->get_info(cam, &info)) < 0 ||
+            (k = cam->ops->get_intrinsics(cam, &p->mode, &intr)) < 0)
+                return k;
+        if (cam->ops->get_controls)
+                cam->ops->get_controls(cam, &ctl);
+        rsd_scene_new n = {
+                .camera_id = d->camera_db_id, .label = p->label, .mode = p->mode, .intrinsics = intr,
+                .baseline_m = info.baseline_m, .depth_scale = info.depth_scale, .controls = ctl,
+                .frames_requested = p->frames,
+        };
+        int64_t id;
+        if ((k = rsd_store_scene_create(d->store, &n, &id)) < 0)
+                return k;
+        rsd_recorder *r = calloc(1, sizeof(*r));
+        if (!r) {
+                rsd_store_scene_finish(d->store, id, "failed", "out of memory", 0);
+                return -ENOMEM;
+        }
+        r->d = d;
+        r->scene_id = id;
+        r->total = p->frames;
+        r->width = p->mode.width;
+        r->height = p->mode.height;
+        r->start_usec = r->last_progress_usec = rsd_now_usec();
+        d->recorder = r;
+        k = cam->ops->start(cam, &p->mode);
+        if (k < 0) {
+                char why[200];
+                snprintf(why, sizeof(why), "the camera could not start streaming: %s", strerror(-k));
+                recorder_finish(r, "failed", why);
+                recorder_free_if_idle(r);
+                return k;
+        }
+        log_info("scene %lld: recording %d frames at %dx%d@%d, label \"%s\"", (long long)id, p->frames,
+                 p->mode.width, p->mode.height, p->mode.fps, p->label ? p->label : "");
+        emit_state(d, id, "recording", NULL);
+        rsd_daemon_status_changed(d);
+        *ret_scene_id = id;
+        return 0;
+}
+
+void rsd_recorder_abort(rsd_daemon *d, const char *reason) {
+        rsd_recorder *r = d->recorder;
+        if (!r)
+                return;
+        recorder_finish(r, "failed", reason);
+        recorder_free_if_idle(r);
+}
+
+void rsd_recorder_camera_event(rsd_daemon *d, rsd_camera_event ev, int err) {
+        rsd_recorder *r = d->recorder;
+        if (!r || ev == RSD_CAMERA_ATTACHED)
+                return;
+        char why[256];
+        if (ev == RSD_CAMERA_DETACHED)
+                snprintf(why, sizeof(why), "the camera was unplugged after %d of %d frames", r->accepted,
+                         r->total);
+        else
+                snprintf(why, sizeof(why), "the camera stream failed after %d of %d frames: %s", r->accepted,
+                         r->total, strerror(err < 0 ? -err : EIO));
+        recorder_finish(r, "failed", why);
+        recorder_free_if_idle(r);
+}
+
+int64_t rsd_recorder_scene_id(const rsd_recorder *r) { return r->scene_id; }
+int rsd_recorder_frames_done(const rsd_recorder *r) { return r->stored; }
+int rsd_recorder_frames_total(const rsd_recorder *r) { return r->total; }
+bool rsd_recorder_busy(const rsd_recorder *r) { return r->in_flight > 0; }

@@ -1,0 +1,67 @@
+/* The Unix-socket JSON-RPC server: connections, line framing, bounded output queues.
+ *
+ * It validates the JSON-RPC envelope itself and hands well-formed requests to the
+ * dispatch callback, which answers with rsd_client_reply(). Output is queued per
+ * client: while a client's queue is above the high-water mark, its requests are not
+ * read (backpressure); an event that would push the queue over the limit disconnects
+ * the client, so a client that does not read can never grow the daemon's memory. */
+#pragma once
+#include <cJSON.h>
+#include <stdbool.h>
+#include <stddef.h>
+#include <uv.h>
+
+#include "proto/message.h"
+
+typedef struct rsd_server rsd_server;
+typedef struct rsd_client rsd_client;
+
+enum {
+        RSD_TOPIC_SCENE  = 1u << 0,
+        RSD_TOPIC_CAMERA = 1u << 1,
+        RSD_TOPIC_JOB    = 1u << 2,
+        RSD_TOPIC_ALL    = (1u << 3) - 1,
+};
+
+/* A reply under construction. Attachment data listed in atts is owned (free()d). */
+typedef struct rsd_reply {
+        cJSON *result;
+        int error_code;              /* 0 = success */
+        char error_message[512];
+        rsd_attachment *atts;
+        size_t n_atts, cap_atts;
+} rsd_reply;
+
+/* Takes ownership of data (malloc'd). */
+int rsd_reply_attach(rsd_reply *r, const char *name, const char *dtype, const char *encoding,
+                     int ndim, const int64_t *shape, void *data, size_t nbytes);
+/* Sets an error; returns code so handlers can "return rsd_reply_error(...)". */
+int rsd_reply_error(rsd_reply *r, int code, const char *fmt, ...) __attribute__((format(printf, 3, 4)));
+void rsd_reply_done(rsd_reply *r);   /* frees whatever is left */
+
+typedef void (*rsd_dispatch_cb)(rsd_client *c, const char *method, const cJSON *params,
+                                rsd_reply *reply, void *user);
+
+typedef struct rsd_server_config {
+        size_t max_line;             /* request line limit */
+        size_t client_queue_limit;   /* output bytes queued per client */
+        int max_clients;
+        rsd_dispatch_cb dispatch;
+        void *user;
+} rsd_server_config;
+
+int rsd_server_new(uv_loop_t *loop, const rsd_server_config *cfg, rsd_server **ret);
+/* Binds PATH with mode 0660, replacing a stale socket; -EADDRINUSE if a live one answers. */
+int rsd_server_listen_path(rsd_server *s, const char *path);
+int rsd_server_listen_fd(rsd_server *s, int fd);
+/* Stops accepting; existing clients go on. */
+void rsd_server_stop_listening(rsd_server *s);
+/* Closes everything; safe to call once; the server is freed when its handles are closed. */
+void rsd_server_close(rsd_server *s);
+
+void rsd_server_broadcast(rsd_server *s, unsigned topic, const cJSON *msg);
+int rsd_server_client_count(rsd_server *s);
+const char *rsd_server_socket_desc(rsd_server *s);
+
+void rsd_client_set_topics(rsd_client *c, unsigned topics);
+unsigned rsd_client_id(rsd_client *c);

@@ -1,0 +1,5 @@
+schema_files = files('001-initial.sql')
+schema_c = custom_target('schema.c',
+  input : ['embed.py'] + schema_files,
+  output : 'schema.c',
+  command : [python, '@INPUT0@', '@OUTPUT@', schema_files])

@@ -1,0 +1,35 @@
+# Integration tests: real rsdd and rsdctl processes, real sockets, a real SQLite file.
+# Each test_*.py is a standalone unittest program (exit 77 = skipped).
+integration_tests = [
+  ['test_record_export', 150],
+  ['test_bad_requests', 120],
+  ['test_crash_recovery', 120],
+  ['test_shutdown', 120],
+  ['test_unplug', 120],
+  ['test_events', 150],
+  ['test_disturbance', 120],
+  ['test_protocol_doc', 120],
+  ['test_socket_activation', 120],
+  ['test_rsdctl', 120],
+]
+
+# tests/meson.build's test_env sets RSD_BUILD_DIR, RSD_SOURCE_DIR and the sanitizer options.
+if is_variable('test_env')
+  integration_env = test_env
+else
+  integration_env = environment({
+    'RSD_BUILD_DIR' : meson.project_build_root(),
+    'RSD_SOURCE_DIR' : meson.project_source_root(),
+  })
+endif
+
+foreach t : integration_tests
+  test(t[0], python,
+    args : [files(t[0] + '.py')],
+    suite : 'integration',
+    is_parallel : false,
+    timeout : t[1],
+    env : integration_env,
+    depends : [rsdd, rsdctl],
+    workdir : meson.current_source_dir())
+endforeach
