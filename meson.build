@@ -41,6 +41,8 @@ rsd_common = static_library('rsd-common',
 rsd_common_dep = declare_dependency(link_with : rsd_common, include_directories : inc,
   dependencies : [cjson_dep])
 
+install_data('README.md', 'proto/PROTOCOL.md', install_dir : get_option('datadir') / 'doc' / 'rsd')
+
 subdir('schema')
 subdir('daemon')
 subdir('client')

@@ -228,9 +228,24 @@ volatile sig_atomic_t last_signal = 0;
 static sigset_t saved_mask;
 static bool signals_trapped = false;
 
+char second_signal_note[256] = "";
+
 static void on_signal(int sig) {
         got_signal++;
         last_signal = sig;
+        /* A second signal ends rsdctl at once, even inside a call that waits for a stuck
+         * daemon: the default action, raised now, is taken when the handler returns (the
+         * signal is blocked until then). Only async-signal-safe calls here. */
+        if (got_signal >= 2) {
+                if (second_signal_note[0]) {
+                        ssize_t k = write(STDERR_FILENO, second_signal_note, strlen(second_signal_note));
+                        (void) k;
+                }
+                struct sigaction sa = { .sa_handler = SIG_DFL };
+                sigemptyset(&sa.sa_mask);
+                sigaction(sig, &sa, NULL);
+                raise(sig);
+        }
 }
 
 void trap_signals(rpc_client *c, const int *sigs, size_t n) {
@@ -575,7 +590,7 @@ static void help_main(void) {
                "EXAMPLES\n"
                "  rsdctl status\n"
                "  rsdctl device info\n"
-               "  rsdctl scene record --frames 300 --label desk --width 848 --height 480 --fps 30\n"
+               "  rsdctl scene record --frames 300 --label desk --width 848 --height 480\n"
                "  id=$(rsdctl scene record --no-wait --frames 50)\n"
                "  rsdctl scene list --state complete\n"
                "  rsdctl --json=short scene show 7\n"
@@ -587,6 +602,37 @@ static void help_main(void) {
                "\n"
                "rsdctl %s, protocol %d\n",
                RSD_VERSION, RSD_PROTOCOL_VERSION);
+}
+
+/* Prints text filled to width columns: single newlines are spaces, blank lines separate
+ * paragraphs. */
+static void print_wrapped(const char *text, size_t width) {
+        size_t col = 0;
+        for (const char *p = text; *p;) {
+                if (p[0] == '\n' && p[1] == '\n') {
+                        fputs(col ? "\n\n" : "\n", stdout);
+                        col = 0;
+                        p += 2;
+                        continue;
+                }
+                if (*p == ' ' || *p == '\n') {
+                        p++;
+                        continue;
+                }
+                size_t n = strcspn(p, " \n");
+                if (col > 0 && col + 1 + n > width) {
+                        putchar('\n');
+                        col = 0;
+                } else if (col > 0) {
+                        putchar(' ');
+                        col++;
+                }
+                fwrite(p, 1, n, stdout);
+                col += n;
+                p += n;
+        }
+        if (col)
+                putchar('\n');
 }
 
 static void help_verb(const verb *v) {
@@ -608,7 +654,7 @@ static void help_verb(const verb *v) {
                 col += strlen(w);
         }
         printf("\n\n%s.\n\n", v->summary);
-        fputs(v->description, stdout);
+        print_wrapped(v->description, 79);
         if (has_options(v)) {
                 printf("\nOptions:\n");
                 print_options(stdout, v->options, v->n_options);

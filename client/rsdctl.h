@@ -61,7 +61,9 @@ bool json_num(const cJSON *o, const char *key, double *ret);
 int64_t json_int(const cJSON *o, const char *key, int64_t def);
 
 /* Signals: handle sigs (SIGINT, ...) by counting them in got_signal; they stay blocked
- * except while waiting on the connection, so a wait can never miss one. */
+ * except while waiting on the connection, so a wait can never miss one. A second signal
+ * kills the process (by the signal), after writing second_signal_note to stderr. */
+extern char second_signal_note[256];
 extern volatile sig_atomic_t got_signal;
 extern volatile sig_atomic_t last_signal;
 void trap_signals(rpc_client *c, const int *sigs, size_t n);

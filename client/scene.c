@@ -338,13 +338,10 @@ int verb_scene_record(_unused_ int argc, _unused_ char **argv) {
         }
         m = rpc_msg_free(m);
 
+        snprintf(second_signal_note, sizeof(second_signal_note),
+                 "\nrsdctl: stopped waiting; scene %" PRId64 " may still be recording\n", id);
         bool cancel_sent = false;
         while (!final_state) {
-                if (got_signal >= 2) {
-                        progress_clear(&p);
-                        fprintf(stderr, "rsdctl: stopped waiting; scene %" PRId64 " may still be recording\n", id);
-                        die_by_signal(SIGINT);
-                }
                 if (got_signal && !cancel_sent) {
                         cancel_sent = true;
                         r = send_cancel(c, &p, id);
@@ -444,8 +441,8 @@ static int write_file(const char *dir, const char *name, const void *data, size_
         char *path = NULL;
         if (asprintf(&path, "%s/%s", dir, name) < 0)
                 return -ENOMEM;
-        /* Parents inside DIR: only a name with a subdirectory other than color/ or depth/
-         * needs this, the validation keeps it inside DIR. */
+        /* The name's directories inside DIR (color/ and depth/ exist already; a valid name
+         * cannot leave DIR). */
         char *slash = strrchr(path, '/');
         int r = 0;
         if (slash > path + strlen(dir)) {

@@ -26,7 +26,7 @@ struct rsd_client {
         char *readbuf;
         size_t queued;                /* output bytes handed to uv_write and not yet written */
         unsigned topics;
-        bool reading, closing, close_after_write;
+        bool reading, closing, close_after_write, resuming;
 };
 
 struct rsd_server {
@@ -123,6 +123,9 @@ static void client_close(rsd_client *c) {
 }
 
 static void client_pause_or_resume(rsd_client *c);
+static int on_line(void *user, char *line, size_t len);
+static void on_alloc(uv_handle_t *h, size_t suggested, uv_buf_t *buf);
+static void on_read(uv_stream_t *st, ssize_t nread, const uv_buf_t *buf);
 
 static void on_write(uv_write_t *req, int status) {
         write_req *w = (write_req *)req;
@@ -264,14 +267,37 @@ static int on_line(void *user, char *line, size_t len) {
         handle_request(c, req);
         cJSON_Delete(req);
         /* A handler may have closed the client, or it may now be over its high-water mark:
-         * stop consuming this read's remaining lines in that case too. */
-        return c->closing ? -ECONNRESET : 0;
+         * then the rest of this read waits (backpressure holds within one read, too). */
+        if (c->closing)
+                return -ECONNRESET;
+        return c->queued > c->server->cfg.client_queue_limit / 2 ? RSD_LINE_PAUSE : 0;
 }
 
 static void on_alloc(uv_handle_t *h, size_t suggested, uv_buf_t *buf) {
         rsd_client *c = (rsd_client *)h;
         buf->base = c->readbuf;
         buf->len = READ_CHUNK;
+}
+
+static void client_feed_result(rsd_client *c, int r) {
+        if (r == -E2BIG) {
+                char msg[128];
+                snprintf(msg, sizeof(msg), "request too large: a line may hold at most %zu bytes",
+                         c->reader.max_line);
+                log_warning("client %u: %s; closing the connection", c->id, msg);
+                client_send_error(c, NULL, RSD_RPC_TOO_LARGE, msg);
+                if (c->reading)
+                        uv_read_stop((uv_stream_t *)&c->pipe);
+                c->reading = false;
+                c->close_after_write = true;
+                if (c->queued == 0)
+                        client_close(c);
+        } else if (r == RSD_LINE_PAUSE) {
+                client_pause_or_resume(c);
+        } else if (r < 0 && r != -ECONNRESET) {
+                log_warning_errno(r, "client %u: %m; closing the connection", c->id);
+                client_close(c);
+        }
 }
 
 static void on_read(uv_stream_t *st, ssize_t nread, const uv_buf_t *buf) {
@@ -284,36 +310,37 @@ static void on_read(uv_stream_t *st, ssize_t nread, const uv_buf_t *buf) {
         }
         if (nread == 0 || c->closing)
                 return;
-        int r = rsd_line_reader_feed(&c->reader, buf->base, (size_t)nread, on_line, NULL, c);
-        if (r == -E2BIG) {
-                char msg[128];
-                snprintf(msg, sizeof(msg), "request too large: a line may hold at most %zu bytes",
-                         c->reader.max_line);
-                log_warning("client %u: %s; closing the connection", c->id, msg);
-                client_send_error(c, NULL, RSD_RPC_TOO_LARGE, msg);
-                uv_read_stop(st);
-                c->reading = false;
-                c->close_after_write = true;
-                if (c->queued == 0)
-                        client_close(c);
-        } else if (r < 0 && r != -ECONNRESET) {
-                log_warning_errno(r, "client %u: %m; closing the connection", c->id);
-                client_close(c);
-        }
+        client_feed_result(c, rsd_line_reader_feed(&c->reader, buf->base, (size_t)nread, on_line, NULL, c));
 }
 
-/* Backpressure: stop reading requests while the output queue is above half the limit. */
+/* Backpressure: stop reading requests while the output queue is above half the limit;
+ * go on (with the lines already read, then the socket) once it has drained to a quarter. */
 static void client_pause_or_resume(rsd_client *c) {
-        if (c->closing || c->close_after_write)
+        if (c->closing || c->close_after_write || c->resuming)
                 return;
         size_t high = c->server->cfg.client_queue_limit / 2;
-        if (c->reading && c->queued > high) {
-                uv_read_stop((uv_stream_t *)&c->pipe);
+        if (c->queued > high) {
+                if (c->reading)
+                        uv_read_stop((uv_stream_t *)&c->pipe);
                 c->reading = false;
-        } else if (!c->reading && c->queued <= high / 2) {
-                if (uv_read_start((uv_stream_t *)&c->pipe, on_alloc, on_read) == 0)
-                        c->reading = true;
+                return;
         }
+        if (c->reading || c->queued > high / 2)
+                return;
+        if (rsd_line_reader_paused(&c->reader)) {
+                c->resuming = true;
+                int k = rsd_line_reader_resume(&c->reader, on_line, NULL, c);
+                c->resuming = false;
+                if (k != 0) {
+                        /* paused again: the next completed write comes back here */
+                        client_feed_result(c, k);
+                        return;
+                }
+                if (c->closing || c->close_after_write || c->queued > high / 2)
+                        return;
+        }
+        if (uv_read_start((uv_stream_t *)&c->pipe, on_alloc, on_read) == 0)
+                c->reading = true;
 }
 
 static void on_connection(uv_stream_t *listener, int status) {

@@ -11,8 +11,9 @@ void rsd_line_reader_init(rsd_line_reader *r, size_t max_line) {
 
 void rsd_line_reader_free(rsd_line_reader *r) {
         free(r->buf);
-        r->buf = NULL;
-        r->len = r->cap = 0;
+        free(r->pending);
+        r->buf = r->pending = NULL;
+        r->len = r->cap = r->pending_len = 0;
 }
 
 void rsd_line_reader_expect_raw(rsd_line_reader *r, uint64_t n) {
@@ -72,6 +73,28 @@ int rsd_line_reader_feed(rsd_line_reader *r, const char *data, size_t len,
                 k = on_line(user, r->buf, n);
                 if (k < 0)
                         return k;
+                if (k == RSD_LINE_PAUSE) {
+                        if (len > 0) {
+                                r->pending = malloc(len);
+                                if (!r->pending)
+                                        return -ENOMEM;
+                                memcpy(r->pending, data, len);
+                                r->pending_len = len;
+                        }
+                        return RSD_LINE_PAUSE;
+                }
         }
         return 0;
+}
+
+int rsd_line_reader_resume(rsd_line_reader *r, rsd_line_cb on_line, rsd_raw_cb on_raw, void *user) {
+        char *p = r->pending;
+        size_t n = r->pending_len;
+        r->pending = NULL;
+        r->pending_len = 0;
+        if (!p)
+                return 0;
+        int k = rsd_line_reader_feed(r, p, n, on_line, on_raw, user);
+        free(p);
+        return k;
 }

@@ -21,9 +21,6 @@ static const rsd_camera_mode sim_modes[] = {
         { 424, 240, 90 }, { 424, 240, 60 }, { 424, 240, 30 }, { 424, 240, 15 }, { 424, 240, 6 },
 };
 
-/* A loop stalled longer than this loses frames, as a real camera would, instead of bursting. */
-#define SIM_MAX_LAG_MS 250.0
-
 typedef enum sim_state {
         SIM_IDLE,
         SIM_STARTING,               /* waiting for the render on the threadpool */
@@ -60,6 +57,7 @@ typedef struct rsd_sim_camera {
         bool have_recording;
         uint32_t rec_scene_index;   /* of the current / last recording */
         rsd_sim_render *render;     /* clean render of scene at render->view's size */
+        rsd_sim_render *part;       /* scratch for motion frames, same view */
         uint16_t *depth;            /* frame buffers, buf_n pixels */
         uint8_t *color;
         size_t buf_n;
@@ -101,7 +99,8 @@ void rsd_sim_options_init(rsd_sim_options *o) {
                 .model = "D435",
                 .seed = 1,
                 .replug_after_ms = 1000,
-                .lighting_gain = 1.6,
+                .max_lag_ms = 250,
+                .lighting_gain = 0.3,   /* lights dimmed: strong enough for the motion rule */
         };
         rsd_sim_effects_init(&o->effects);
 }
@@ -508,7 +507,6 @@ static int sim_stop(rsd_camera *cam) {
         return 0;
 }
 
-
 static void on_replug_timer(uv_timer_t *t) {
         rsd_sim_camera *s = t->data;
 
@@ -575,13 +573,23 @@ static int sim_produce(rsd_sim_camera *s, uint64_t k, uint32_t *ret_flags) {
                 rsd_sim_motion_sphere(&s->render->view, ((double) (k - motion->start) + 0.5) / (double) motion->count, &sp);
                 rsd_sim_sphere_rect(&s->render->view, &sp, &rc);
                 if (rc.w > 0) {
-                        r = rsd_sim_render_new(&s->render->view, &rc, &part);
+                        /* one scratch render of the whole view, re-targeted per frame */
+                        if (s->part && (s->part->view.width != s->render->view.width ||
+                                        s->part->view.height != s->render->view.height))
+                                s->part = rsd_sim_render_free(s->part);
+                        if (!s->part) {
+                                r = rsd_sim_render_new(&s->render->view, NULL, &s->part);
+                                if (r < 0)
+                                        return r;
+                        }
+                        part = s->part;
+                        r = rsd_sim_render_set_rect(part, &rc);
                         if (r < 0)
                                 return r;
-                        rsd_sim_render_scene(part, s->scene, &sp);
-                        rsd_sim_render_effects(part, &s->opt.effects);
+                        r = rsd_sim_render_overlay(part, s->render, s->scene, &sp, &s->opt.effects);
+                        if (r < 0)
+                                return r;
                         rsd_sim_synthesize(part, &s->opt.effects, rsd_hash64(seed ^ 0x3071ull), gain, s->depth, s->color);
-                        rsd_sim_render_free(part);
                 }
                 flags |= RSD_FRAME_FLAG_DISTURBED;
         }
@@ -591,16 +599,21 @@ static int sim_produce(rsd_sim_camera *s, uint64_t k, uint32_t *ret_flags) {
 
 static void on_frame_timer(uv_timer_t *t) {
         rsd_sim_camera *s = t->data;
-        double now = (double) uv_now(s->cam.loop);
         uint64_t k = s->next_frame, gen = s->gen;
         uint32_t flags;
+        double now;
         int f, r;
 
         if (s->closing || s->state != SIM_STREAMING)
                 return;
+        /* a timer re-armed with delay 0 runs in the same pass, on the loop's cached time;
+         * lag and the next delay need the real one */
+        uv_update_time(s->cam.loop);
+        now = (double) uv_now(s->cam.loop);
 
         /* a long stall loses the frames in between instead of delivering a burst */
-        if (now - (s->t0_ms + (double) (k + 1) * s->period_ms) > RSD_MAX(SIM_MAX_LAG_MS, 4 * s->period_ms)) {
+        if (s->opt.max_lag_ms >= 0 &&
+            now - (s->t0_ms + (double) (k + 1) * s->period_ms) > RSD_MAX((double) s->opt.max_lag_ms, 4 * s->period_ms)) {
                 uint64_t cur = (uint64_t) ((now - s->t0_ms) / s->period_ms);
                 if (cur > k + 1)
                         k = cur - 1;
@@ -652,6 +665,7 @@ static void on_frame_timer(uv_timer_t *t) {
 
 static void sim_free(rsd_sim_camera *s) {
         rsd_sim_render_free(s->render);
+        rsd_sim_render_free(s->part);
         rsd_sim_scene_free(s->scene);
         free(s->depth);
         free(s->color);

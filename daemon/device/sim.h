@@ -46,7 +46,10 @@ typedef struct rsd_sim_options {
         uint32_t scene_index;      /* scene of the first recording; default 0 */
         bool scene_per_recording;  /* each start() shows scene_index + n; else always the same */
         int replug_after_ms;       /* 1000; < 0 = stays unplugged */
-        double lighting_gain;      /* 1.6 */
+        int max_lag_ms;            /* a loop stalled longer than max(this, 4 frames) loses the
+                                    * frames in between, like a real camera; 250. < 0 = never:
+                                    * always catch up (deterministic frame sets for tests) */
+        double lighting_gain;      /* 0.3: the lights dim, enough for the motion rule to see it */
         rsd_sim_effects effects;   /* noise model parameters (rsd_sim_effects_init defaults) */
         size_t n_disturb;
         rsd_sim_disturbance disturb[RSD_SIM_MAX_DISTURBANCES];
@@ -69,8 +72,8 @@ rsd_sim_disturbance_type rsd_sim_disturbance_type_from_string(const char *s);
  * recording, start() returns at once and the clean render runs on the libuv threadpool
  * (~0.1 s at 848x480, ~0.25 s at 1280x720); frame 0 comes one frame period after it is
  * done, and a render failure (-ENOMEM) arrives as RSD_CAMERA_STREAM_ERROR. Frame k has
- * timestamp_ms = (k+1)·1000/fps; a loop stalled by more than max(250 ms, 4 frames) loses
- * the frames in between (sequence numbers skip) instead of receiving a burst.
+ * timestamp_ms = (k+1)·1000/fps; a loop stalled by more than max(max_lag_ms, 4 frames)
+ * loses the frames in between (sequence numbers skip) instead of receiving a burst.
  * destroy() is safe from within callbacks; memory is released from uv_close callbacks (or
  * when a render in flight returns), so run the loop until it has no more handles. */
 int rsd_sim_camera_new(uv_loop_t *loop, const rsd_sim_options *o, rsd_camera **ret);

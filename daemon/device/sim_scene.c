@@ -522,8 +522,12 @@ static double uni(rsd_rng *r, double lo, double hi) {
 
 static void random_material(rsd_rng *r, rsd_sim_material *m, double lo, double hi, double patch_lo,
                             double patch_hi, double dark, double glossy) {
-        rsd_sim_material_init(m, (float) uni(r, lo, hi), (float) uni(r, lo, hi), (float) uni(r, lo, hi));
-        m->ir_albedo = (float) RSD_CLAMP(m->ir_albedo * uni(r, 0.7, 1.3), 0.02, 0.95);
+        /* one draw per statement: argument and initializer-list evaluation order is
+         * unspecified in C, and scenes must not depend on the compiler */
+        float cr = (float) uni(r, lo, hi), cg = (float) uni(r, lo, hi), cb = (float) uni(r, lo, hi);
+        rsd_sim_material_init(m, cr, cg, cb);
+        double ir = m->ir_albedo * uni(r, 0.7, 1.3);   /* not inside RSD_CLAMP: it evaluates x twice */
+        m->ir_albedo = (float) RSD_CLAMP(ir, 0.02, 0.95);
         m->patch_m = (float) uni(r, patch_lo, patch_hi);
         m->dark_frac = (float) dark;
         m->glossy_frac = (float) glossy;
@@ -560,7 +564,10 @@ int rsd_sim_scene_new_procedural(uint64_t seed, uint32_t index, rsd_sim_scene **
 
         /* Room: floor at y = 0, ceiling at y = −H, back wall at z = 0, far wall at z = D. */
         double W = uni(&rng, 3.6, 6.0), D = uni(&rng, 4.5, 7.5), H = uni(&rng, 2.5, 3.1);
-        double cam[3] = { uni(&rng, -W / 5, W / 5), -uni(&rng, 0.9, 1.5), uni(&rng, 0.3, 0.8) };
+        double cam[3];   /* one draw per statement, see random_material() */
+        cam[0] = uni(&rng, -W / 5, W / 5);
+        cam[1] = -uni(&rng, 0.9, 1.5);
+        cam[2] = uni(&rng, 0.3, 0.8);
         double yaw = uni(&rng, -22, 22) * DEG, pitch = uni(&rng, 6, 20) * DEG;
         rsd_sim_scene_set_camera(s, cam, yaw, pitch);
 
@@ -600,30 +607,39 @@ int rsd_sim_scene_new_procedural(uint64_t seed, uint32_t index, rsd_sim_scene **
                 s->prims[s->n - 1].room_wall = true;
         }
 
-        double light[3] = { uni(&rng, -W / 4, W / 4), -H + 0.15, uni(&rng, 1.5, RSD_MAX(1.6, D - 1.0)) };
-        rsd_sim_scene_set_light(s, light, uni(&rng, 8, 14), uni(&rng, 0.1, 0.22));
+        double light[3];
+        light[0] = uni(&rng, -W / 4, W / 4);
+        light[1] = -H + 0.15;
+        light[2] = uni(&rng, 1.5, RSD_MAX(1.6, D - 1.0));
+        double power = uni(&rng, 8, 14), ambient = uni(&rng, 0.1, 0.22);
+        rsd_sim_scene_set_light(s, light, power, ambient);
 
         int n_box = 3 + (int) (rsd_rng_next(&rng) % 4), n_cyl = 1 + (int) (rsd_rng_next(&rng) % 3);
         bool board = rsd_rng_uniform(&rng) < 0.7;
         vec3 cp = s->cam_pos;
 
         for (int i = 0; i < n_box; i++) {
-                double half[3] = { uni(&rng, 0.1, 0.45), uni(&rng, 0.1, 0.6), uni(&rng, 0.1, 0.45) };
-                double br = sqrt(half[0] * half[0] + half[2] * half[2]), c[3];
+                double half[3], c[3];
+                half[0] = uni(&rng, 0.1, 0.45);
+                half[1] = uni(&rng, 0.1, 0.6);
+                half[2] = uni(&rng, 0.1, 0.45);
+                double br = sqrt(half[0] * half[0] + half[2] * half[2]);
 
                 place_object(&rng, cp, yaw, W, D, br, 0.7, 4.0, &c[0], &c[2]);
                 c[1] = -half[1];
                 random_material(&rng, &m, 0.15, 0.85, 0.06, 0.2, 0.1, 0.12);
                 if (i == 0) {            /* one very dark object (black plastic, fabric) */
-                        rsd_sim_material_init(&m, (float) uni(&rng, 0.02, 0.05), (float) uni(&rng, 0.02, 0.05),
-                                              (float) uni(&rng, 0.02, 0.05));
+                        float cr = (float) uni(&rng, 0.02, 0.05), cg = (float) uni(&rng, 0.02, 0.05),
+                              cb = (float) uni(&rng, 0.02, 0.05);
+                        rsd_sim_material_init(&m, cr, cg, cb);
                         m.ir_albedo = (float) uni(&rng, 0.02, 0.06);
                 } else if (i == 1) {     /* one glossy object */
                         m.gloss = 0.7f;
                         m.shininess = 50;
                         m.glossy_frac = 0;
                 }
-                r = rsd_sim_scene_add_box(s, c, half, uni(&rng, -M_PI, M_PI), 0, &m);
+                double box_yaw = uni(&rng, -M_PI, M_PI);
+                r = rsd_sim_scene_add_box(s, c, half, box_yaw, 0, &m);
                 if (r < 0)
                         goto fail;
         }
@@ -639,13 +655,17 @@ int rsd_sim_scene_new_procedural(uint64_t seed, uint32_t index, rsd_sim_scene **
         }
         if (board) {
                 /* a thin board leaning back, roughly facing the camera: slanted in both axes */
-                double half[3] = { uni(&rng, 0.35, 0.6), uni(&rng, 0.5, 0.9), 0.012 };
-                double tilt = uni(&rng, 15, 35) * DEG, c[3];
+                double half[3], c[3];
+                half[0] = uni(&rng, 0.35, 0.6);
+                half[1] = uni(&rng, 0.5, 0.9);
+                half[2] = 0.012;
+                double tilt = uni(&rng, 15, 35) * DEG;
 
                 place_object(&rng, cp, yaw, W, D, half[0] + 0.3, 1.2, 3.5, &c[0], &c[2]);
                 c[1] = -half[1] * cos(tilt);
                 random_material(&rng, &m, 0.3, 0.8, 0.08, 0.2, 0.1, 0.1);
-                r = rsd_sim_scene_add_box(s, c, half, yaw + uni(&rng, -0.5, 0.5), tilt, &m);
+                double board_yaw = yaw + uni(&rng, -0.5, 0.5);
+                r = rsd_sim_scene_add_box(s, c, half, board_yaw, tilt, &m);
                 if (r < 0)
                         goto fail;
         }
@@ -763,19 +783,23 @@ bool rsd_sim_effect_out_of_range(const rsd_sim_effects *e, double z, double disp
 
 /* ---- renders ------------------------------------------------------------------------- */
 
+static bool rect_in_view(const rsd_sim_view *v, const rsd_sim_rect *rc) {
+        return rc->w > 0 && rc->h > 0 && rc->x >= 0 && rc->y >= 0 && rc->x + rc->w <= v->width &&
+               rc->y + rc->h <= v->height;
+}
+
 int rsd_sim_render_new(const rsd_sim_view *v, const rsd_sim_rect *rect, rsd_sim_render **ret) {
         rsd_sim_rect rc = rect ? *rect : (rsd_sim_rect) { 0, 0, v->width, v->height };
         rsd_sim_render *r;
 
-        if (v->width <= 0 || v->height <= 0 || rc.w <= 0 || rc.h <= 0 || rc.x < 0 || rc.y < 0 ||
-            rc.x + rc.w > v->width || rc.y + rc.h > v->height)
+        if (v->width <= 0 || v->height <= 0 || !rect_in_view(v, &rc))
                 return -EINVAL;
         r = calloc(1, sizeof(*r));
         if (!r)
                 return -ENOMEM;
         r->view = *v;
         r->rect = rc;
-        r->n = (size_t) rc.w * rc.h;
+        r->n = r->cap = (size_t) rc.w * rc.h;
         r->z = calloc(r->n, sizeof(float));
         r->cos_inc = calloc(r->n, sizeof(float));
         r->dgrad = calloc(r->n, sizeof(float));
@@ -793,6 +817,16 @@ int rsd_sim_render_new(const rsd_sim_view *v, const rsd_sim_rect *rect, rsd_sim_
                 return -ENOMEM;
         }
         *ret = r;
+        return 0;
+}
+
+int rsd_sim_render_set_rect(rsd_sim_render *r, const rsd_sim_rect *rect) {
+        if (!rect_in_view(&r->view, rect))
+                return -EINVAL;
+        if ((size_t) rect->w * rect->h > r->cap)
+                return -ENOBUFS;
+        r->rect = *rect;
+        r->n = (size_t) rect->w * rect->h;
         return 0;
 }
 
@@ -953,147 +987,189 @@ static bool any_hit(const prim_bounds *const *list, size_t n, const sim_prim *sk
         return false;
 }
 
-void rsd_sim_render_scene(rsd_sim_render *r, const rsd_sim_scene *s, const rsd_sim_sphere *extra) {
-        const rsd_sim_view *v = &r->view;
-        const double *R = s->cam_R;
-        vec3 o = s->cam_pos, o2 = v3_add(o, mat_mul(R, v3(v->baseline_m, 0, 0)));
-        size_t nb = 0, nall = 0, nrow, nocc;
+/* What a render pass needs besides the render: candidate lists and the extra sphere. */
+typedef struct cast_ctx {
+        const rsd_sim_scene *s;
+        const rsd_sim_view *v;
+        vec3 o, o2;                     /* left and right imager, world */
+        sim_prim xp;                    /* the extra sphere, if has_extra */
+        bool has_extra;
         prim_bounds *bounds;
-        const prim_bounds **all, **row_list, **occ_list;
-        sim_prim xp;
+        size_t nb;
+        const prim_bounds **all;        /* light-shadow casters: static, not room walls */
+        size_t nall;
+        const prim_bounds **row_list;   /* what can cover the current row */
+        size_t nrow;
+        const prim_bounds **occ_list;   /* scratch for the occlusion test */
+} cast_ctx;
 
-        tables_init();
-        bounds = calloc(s->n + 1, sizeof(*bounds));
-        all = calloc(3 * (s->n + 1), sizeof(*all));
-        if (!bounds || !all) {
-                /* allocation of a few kB failed: nothing sensible to draw */
-                free(bounds);
-                free(all);
-                memset(r->z, 0, r->n * sizeof(float));
-                memset(r->mask, 0, r->n);
-                memset(r->color, 0, r->n * 3);
-                return;
+static int cast_ctx_init(cast_ctx *c, const rsd_sim_scene *s, const rsd_sim_view *v, const rsd_sim_sphere *extra) {
+        const double *R = s->cam_R;
+
+        *c = (cast_ctx) { .s = s, .v = v, .o = s->cam_pos };
+        c->o2 = v3_add(c->o, mat_mul(R, v3(v->baseline_m, 0, 0)));
+        c->bounds = calloc(s->n + 1, sizeof(*c->bounds));
+        c->all = calloc(3 * (s->n + 1), sizeof(*c->all));
+        if (!c->bounds || !c->all) {
+                free(c->bounds);
+                free(c->all);
+                return -ENOMEM;
         }
-        row_list = all + (s->n + 1);
-        occ_list = row_list + (s->n + 1);
+        c->row_list = c->all + (s->n + 1);
+        c->occ_list = c->row_list + (s->n + 1);
 
         for (size_t i = 0; i < s->n; i++)
-                if (prim_project(&s->prims[i], s, v, &bounds[nb]))
-                        nb++;
+                if (prim_project(&s->prims[i], s, v, &c->bounds[c->nb]))
+                        c->nb++;
+        for (size_t i = 0; i < c->nb; i++)
+                if (!c->bounds[i].p->room_wall)
+                        c->all[c->nall++] = &c->bounds[i];
         if (extra) {
-                xp = (sim_prim) {
+                /* added after the light-shadow list: the extra sphere casts no light shadow */
+                c->xp = (sim_prim) {
                         .type = PRIM_SPHERE,
-                        .c = v3_add(o, mat_mul(R, v3_from(extra->center))),
+                        .c = v3_add(c->o, mat_mul(R, v3_from(extra->center))),
                         .radius = extra->radius,
                         .bound2 = extra->radius * extra->radius * 1.0001,
                         .mat = extra->material,
                         .id = SIM_MAX_PRIMS,
                 };
-                if (prim_project(&xp, s, v, &bounds[nb]))
-                        nb++;
+                c->has_extra = true;
+                if (prim_project(&c->xp, s, v, &c->bounds[c->nb]))
+                        c->nb++;
         }
-        /* light shadows: the static scene only (the extra sphere casts none) */
-        for (size_t i = 0; i < nb; i++)
-                if (bounds[i].p != &xp && !bounds[i].p->room_wall)
-                        all[nall++] = &bounds[i];
+        return 0;
+}
 
+static void cast_ctx_done(cast_ctx *c) {
+        free(c->bounds);
+        free(c->all);
+}
+
+static void cast_ctx_row(cast_ctx *c, int vv) {
+        c->nrow = 0;
+        for (size_t i = 0; i < c->nb; i++)
+                if (c->bounds[i].always || (vv >= c->bounds[i].v0 && vv <= c->bounds[i].v1))
+                        c->row_list[c->nrow++] = &c->bounds[i];
+}
+
+/* Unnormalised camera-frame ray of pixel (u, v), q.z = 1, so the hit parameter t is z. */
+static inline vec3 pixel_ray(const rsd_sim_view *v, int u, int vv) {
+        return v3((u - v->cx) / v->fx, (vv - v->cy) / v->fy, 1.0);
+}
+
+/* Everything after the primary hit: geometry features, occlusion, material, colour. */
+static void shade_pixel(cast_ctx *c, rsd_sim_render *r, size_t i, int u, vec3 q, const sim_hit *h) {
+        const rsd_sim_view *v = c->v;
+        const double *R = c->s->cam_R;
+        vec3 d = mat_mul(R, q);
+        uint8_t mask = RSD_SIM_PIX_HIT;
+        size_t nocc = 0;
+
+        if (c->has_extra && h->prim == &c->xp)
+                mask |= RSD_SIM_PIX_EXTRA;
+
+        double z = h->t;
+        vec3 P = v3_add(c->o, v3_scale(d, z));
+        vec3 N = prim_normal(h->prim, P, h->face);
+        if (v3_dot(N, d) > 0)
+                N = v3_scale(N, -1);
+        vec3 nc = mat_tmul(R, N);
+        double nq = fabs(v3_dot(nc, q));
+        r->z[i] = (float) z;
+        r->cos_inc[i] = (float) (nq / sqrt(v3_dot(q, q)));
+        /* d = fB·(n·q)/c on a plane n·P = c, so ∂d/∂u = B·n_x / (z·(n·q)) */
+        r->dgrad[i] = (float) (nq > 1e-9 ? v->baseline_m * fabs(nc.x) / (z * nq) : 1e3);
+
+        /* Occlusion shadow: can the right imager see P? The segment from it to P projects
+         * onto this row, right of u (epipolar geometry), so only what reaches there can
+         * block it. */
+        const sim_prim *skip = h->prim->type == PRIM_PLANE ? h->prim : NULL;
+        for (size_t k = 0; k < c->nrow; k++)
+                if (!c->row_list[k]->p->room_wall && (c->row_list[k]->always || c->row_list[k]->u1 >= u))
+                        c->occ_list[nocc++] = c->row_list[k];
+        vec3 D = v3_sub(P, c->o2);
+        double dlen = sqrt(v3_dot(D, D));
+        if (any_hit(c->occ_list, nocc, skip, c->o2, D, 1e-9, 1.0 - 1e-4 / dlen))
+                mask |= RSD_SIM_PIX_OCCLUDED;
+
+        sim_surface sf;
+        double ss, su;
+        prim_surface_coords(h->prim, P, h->face, &ss, &su);
+        material_sample(&h->prim->mat, h->prim->id, h->face, ss, su, &sf);
+        if (sf.dark)
+                mask |= RSD_SIM_PIX_DARK;
+        if (sf.gloss > 0)
+                mask |= RSD_SIM_PIX_GLOSSY;
+        r->ir[i] = sf.ir;
+        r->gloss[i] = sf.gloss;
+
+        /* colour: ambient + Lambertian point light with cast shadows + Blinn-Phong highlight
+         * on glossy surfaces */
+        vec3 L = v3_sub(c->s->light, P);
+        double dl2 = v3_dot(L, L), dl = sqrt(dl2), direct = 0, spec = 0;
+        vec3 l = v3_scale(L, 1.0 / dl);
+        double ndl = v3_dot(N, l);
+        if (ndl > 0 && !any_hit(c->all, c->nall, skip, P, L, 1e-5 / dl, 1.0 - 1e-5 / dl)) {
+                double E = c->s->light_power / dl2;
+                direct = E * ndl;
+                if (sf.gloss > 0) {
+                        vec3 view = v3_normalize(v3_scale(d, -1));
+                        vec3 hv = v3_normalize(v3_add(l, view));
+                        double nh = RSD_MAX(0.0, v3_dot(N, hv));
+                        spec = sf.gloss * E * pow(nh, sf.shininess);
+                }
+        }
+        for (int k = 0; k < 3; k++)
+                r->color[3 * i + k] = encode_srgb(sf.albedo[k] * (c->s->ambient + direct) + spec);
+        r->mask[i] = mask;
+}
+
+static void clear_pixel(rsd_sim_render *r, size_t i) {
+        r->z[i] = r->cos_inc[i] = r->dgrad[i] = r->ir[i] = r->gloss[i] = 0;
+        r->mask[i] = 0;
+        memset(&r->color[3 * i], 0, 3);
+}
+
+void rsd_sim_render_scene(rsd_sim_render *r, const rsd_sim_scene *s, const rsd_sim_sphere *extra) {
+        const rsd_sim_view *v = &r->view;
+        cast_ctx c;
+
+        tables_init();
+        if (cast_ctx_init(&c, s, v, extra) < 0) {
+                /* a few kB failed: nothing sensible to draw */
+                for (size_t i = 0; i < r->n; i++)
+                        clear_pixel(r, i);
+                return;
+        }
         for (int row = 0; row < r->rect.h; row++) {
                 int vv = r->rect.y + row;
 
-                nrow = 0;
-                for (size_t i = 0; i < nb; i++)
-                        if (bounds[i].always || (vv >= bounds[i].v0 && vv <= bounds[i].v1))
-                                row_list[nrow++] = &bounds[i];
-
+                cast_ctx_row(&c, vv);
                 for (int col = 0; col < r->rect.w; col++) {
                         size_t i = (size_t) row * r->rect.w + col;
                         int u = r->rect.x + col;
-                        /* unnormalised ray with q.z = 1: the hit parameter t is z itself */
-                        vec3 q = v3((u - v->cx) / v->fx, (vv - v->cy) / v->fy, 1.0);
-                        vec3 d = mat_mul(R, q);
+                        vec3 q = pixel_ray(v, u, vv), d = mat_mul(s->cam_R, q);
                         double dd = v3_dot(d, d), tmax = 1e4;
                         sim_hit h = { .prim = NULL }, th;
-                        uint8_t mask = 0;
 
-                        nocc = 0;
-                        for (size_t k = 0; k < nrow; k++) {
-                                const prim_bounds *b = row_list[k];
+                        for (size_t k = 0; k < c.nrow; k++) {
+                                const prim_bounds *b = c.row_list[k];
                                 if (!b->always && (u < b->u0 || u > b->u1))
                                         continue;
-                                if (isect_prim(b->p, o, d, dd, 1e-6, tmax, &th)) {
+                                if (isect_prim(b->p, c.o, d, dd, 1e-6, tmax, &th)) {
                                         tmax = th.t;
                                         h = th;
                                         h.prim = b->p;
                                 }
                         }
-                        if (!h.prim) {
-                                r->z[i] = r->cos_inc[i] = r->dgrad[i] = r->ir[i] = r->gloss[i] = 0;
-                                r->mask[i] = 0;
-                                memset(&r->color[3 * i], 0, 3);
-                                continue;
-                        }
-                        mask |= RSD_SIM_PIX_HIT;
-                        if (h.prim == &xp)
-                                mask |= RSD_SIM_PIX_EXTRA;
-
-                        double z = h.t;
-                        vec3 P = v3_add(o, v3_scale(d, z));
-                        vec3 N = prim_normal(h.prim, P, h.face);
-                        if (v3_dot(N, d) > 0)
-                                N = v3_scale(N, -1);
-                        vec3 nc = mat_tmul(R, N);
-                        double nq = fabs(v3_dot(nc, q));
-                        r->z[i] = (float) z;
-                        r->cos_inc[i] = (float) (nq / sqrt(v3_dot(q, q)));
-                        /* d = fB·(n·q)/c on a plane n·P = c, so ∂d/∂u = B·n_x / (z·(n·q)) */
-                        r->dgrad[i] = (float) (nq > 1e-9 ? v->baseline_m * fabs(nc.x) / (z * nq) : 1e3);
-
-                        /* Occlusion shadow: can the right imager see P? The segment from it to
-                         * P projects onto this row, right of u (epipolar geometry), so only
-                         * what reaches there can block it. */
-                        const sim_prim *skip = h.prim->type == PRIM_PLANE ? h.prim : NULL;
-                        for (size_t k = 0; k < nrow; k++)
-                                if (!row_list[k]->p->room_wall && (row_list[k]->always || row_list[k]->u1 >= u))
-                                        occ_list[nocc++] = row_list[k];
-                        vec3 D = v3_sub(P, o2);
-                        double dlen = sqrt(v3_dot(D, D));
-                        if (any_hit(occ_list, nocc, skip, o2, D, 1e-9, 1.0 - 1e-4 / dlen))
-                                mask |= RSD_SIM_PIX_OCCLUDED;
-
-                        sim_surface sf;
-                        double ss, su;
-                        prim_surface_coords(h.prim, P, h.face, &ss, &su);
-                        material_sample(&h.prim->mat, h.prim->id, h.face, ss, su, &sf);
-                        if (sf.dark)
-                                mask |= RSD_SIM_PIX_DARK;
-                        if (sf.gloss > 0)
-                                mask |= RSD_SIM_PIX_GLOSSY;
-                        r->ir[i] = sf.ir;
-                        r->gloss[i] = sf.gloss;
-
-                        /* colour: ambient + Lambertian point light with cast shadows +
-                         * Blinn-Phong highlight on glossy surfaces */
-                        vec3 L = v3_sub(s->light, P);
-                        double dl2 = v3_dot(L, L), dl = sqrt(dl2), direct = 0, spec = 0;
-                        vec3 l = v3_scale(L, 1.0 / dl);
-                        double ndl = v3_dot(N, l);
-                        if (ndl > 0 && !any_hit(all, nall, skip, P, L, 1e-5 / dl, 1.0 - 1e-5 / dl)) {
-                                double E = s->light_power / dl2;
-                                direct = E * ndl;
-                                if (sf.gloss > 0) {
-                                        vec3 view = v3_normalize(v3_scale(d, -1));
-                                        vec3 hv = v3_normalize(v3_add(l, view));
-                                        double nh = RSD_MAX(0.0, v3_dot(N, hv));
-                                        spec = sf.gloss * E * pow(nh, sf.shininess);
-                                }
-                        }
-                        for (int k = 0; k < 3; k++)
-                                r->color[3 * i + k] = encode_srgb(sf.albedo[k] * (s->ambient + direct) + spec);
-                        r->mask[i] = mask;
+                        if (h.prim)
+                                shade_pixel(&c, r, i, u, q, &h);
+                        else
+                                clear_pixel(r, i);
                 }
         }
-        free(bounds);
-        free(all);
+        cast_ctx_done(&c);
 }
 
 /* ---- effects pass -------------------------------------------------------------------- */
@@ -1101,58 +1177,128 @@ void rsd_sim_render_scene(rsd_sim_render *r, const rsd_sim_scene *s, const rsd_s
 /* Below this a hazard is not worth a pow()/exp() per pixel. */
 #define P_NEGLIGIBLE 1e-7
 
-void rsd_sim_render_effects(rsd_sim_render *r, const rsd_sim_effects *e) {
-        double fb = rsd_sim_view_fb(&r->view);
-        /* cut-offs beyond which low_albedo / grazing give less than P_NEGLIGIBLE */
-        double i_cut = e->low_albedo_i50 > 0 && e->low_albedo_slope > 0
-                ? e->low_albedo_i50 * pow(1 / P_NEGLIGIBLE, 1 / e->low_albedo_slope) : 0;
+typedef struct fx_cut {
+        double i_cut, cos_cut;   /* beyond them low_albedo / grazing give < P_NEGLIGIBLE */
+} fx_cut;
+
+static void fx_cut_init(fx_cut *c, const rsd_sim_effects *e) {
         double theta_cut = e->grazing_theta0_deg + e->grazing_width_deg * log(P_NEGLIGIBLE);
-        double cos_cut = e->grazing_width_deg > 0 && theta_cut > 0 ? cos(theta_cut * DEG) : 2;
 
+        c->i_cut = e->low_albedo_i50 > 0 && e->low_albedo_slope > 0
+                ? e->low_albedo_i50 * pow(1 / P_NEGLIGIBLE, 1 / e->low_albedo_slope) : 0;
+        c->cos_cut = e->grazing_width_deg > 0 && theta_cut > 0 ? cos(theta_cut * DEG) : 2;
+}
+
+static void effects_pixel(rsd_sim_render *r, size_t i, int u, const rsd_sim_effects *e, const fx_cut *cut) {
+        uint8_t mask = r->mask[i] & ~(RSD_SIM_PIX_BAND | RSD_SIM_PIX_RANGE);
+        double z = r->z[i], ci = r->cos_inc[i], fb = rsd_sim_view_fb(&r->view), d0, keep, p;
+
+        if (!(mask & RSD_SIM_PIX_HIT) || z <= 0) {
+                r->mask[i] = mask;
+                r->disp[i] = r->sigma_d[i] = 0;
+                r->p_drop[i] = 1;
+                r->p_thresh[i] = UINT32_MAX;
+                return;
+        }
+        d0 = fb / z;
+        if (rsd_sim_effect_in_band(e, u, d0))
+                mask |= RSD_SIM_PIX_BAND;
+        if (rsd_sim_effect_out_of_range(e, z, d0))
+                mask |= RSD_SIM_PIX_RANGE;
+        r->mask[i] = mask;
+
+        keep = 1 - RSD_CLAMP(e->random_dropout_p, 0.0, 1.0);
+        if (mask & RSD_SIM_PIX_OCCLUDED)
+                keep *= 1 - RSD_CLAMP(e->occlusion_shadow_p, 0.0, 1.0);
+        if (ir_return(r->ir[i], ci, z) < cut->i_cut)
+                keep *= 1 - rsd_sim_effect_low_albedo_p(e, r->ir[i], ci, z);
+        if (ci < cut->cos_cut)
+                keep *= 1 - rsd_sim_effect_grazing_p(e, ci);
+        if (r->gloss[i] > 0)
+                keep *= 1 - rsd_sim_effect_specular_p(e, r->gloss[i], ci);
+        p = 1 - keep;
+        if ((mask & (RSD_SIM_PIX_BAND | RSD_SIM_PIX_RANGE)) || p >= 1) {
+                r->disp[i] = r->sigma_d[i] = 0;
+                r->p_drop[i] = 1;
+                r->p_thresh[i] = UINT32_MAX;
+                return;
+        }
+        double s = e->axial_noise_s * rsd_sim_effect_low_albedo_noise_factor(e, r->ir[i], ci, z);
+        double si = rsd_sim_effect_incidence_sigma_d(e, r->dgrad[i]);
+        r->disp[i] = (float) d0;
+        r->sigma_d[i] = (float) sqrt(s * s + si * si);
+        r->p_drop[i] = (float) p;
+        r->p_thresh[i] = p * 4294967296.0 >= 4294967295.0 ? UINT32_MAX : (uint32_t) (p * 4294967296.0);
+}
+
+void rsd_sim_render_effects(rsd_sim_render *r, const rsd_sim_effects *e) {
+        fx_cut cut;
+
+        fx_cut_init(&cut, e);
         for (int row = 0; row < r->rect.h; row++)
+                for (int col = 0; col < r->rect.w; col++)
+                        effects_pixel(r, (size_t) row * r->rect.w + col, r->rect.x + col, e, &cut);
+}
+
+int rsd_sim_render_overlay(rsd_sim_render *r, const rsd_sim_render *base, const rsd_sim_scene *s,
+                           const rsd_sim_sphere *sp, const rsd_sim_effects *e) {
+        const rsd_sim_view *v = &r->view;
+        cast_ctx c;
+        fx_cut cut;
+        int W = v->width, rr;
+
+        if (base->rect.x != 0 || base->rect.y != 0 || base->rect.w != W || base->rect.h != v->height ||
+            base->view.width != W || base->view.height != v->height)
+                return -EINVAL;
+        tables_init();
+        rr = cast_ctx_init(&c, s, v, sp);
+        if (rr < 0)
+                return rr;
+        fx_cut_init(&cut, e);
+
+        for (int row = 0; row < r->rect.h; row++) {
+                int vv = r->rect.y + row;
+
+                cast_ctx_row(&c, vv);
                 for (int col = 0; col < r->rect.w; col++) {
-                        size_t i = (size_t) row * r->rect.w + col;
-                        uint8_t mask = r->mask[i] & ~(RSD_SIM_PIX_BAND | RSD_SIM_PIX_RANGE);
-                        double z = r->z[i], ci = r->cos_inc[i], d0, keep, p, ir_ret;
+                        size_t i = (size_t) row * r->rect.w + col, bi = (size_t) vv * W + r->rect.x + col;
+                        int u = r->rect.x + col;
+                        vec3 q = pixel_ray(v, u, vv), d = mat_mul(s->cam_R, q);
+                        double tmax = base->z[bi] > 0 ? base->z[bi] : 1e4;
+                        sim_hit h;
 
-                        if (!(mask & RSD_SIM_PIX_HIT) || z <= 0) {
-                                r->mask[i] = mask;
-                                r->disp[i] = r->sigma_d[i] = 0;
-                                r->p_drop[i] = 1;
-                                r->p_thresh[i] = UINT32_MAX;
+                        if (isect_prim(&c.xp, c.o, d, v3_dot(d, d), 1e-6, tmax, &h)) {
+                                /* the sphere is in front: cast in full */
+                                h.prim = &c.xp;
+                                shade_pixel(&c, r, i, u, q, &h);
+                                effects_pixel(r, i, u, e, &cut);
                                 continue;
                         }
-                        d0 = fb / z;
-                        if (rsd_sim_effect_in_band(e, r->rect.x + col, d0))
-                                mask |= RSD_SIM_PIX_BAND;
-                        if (rsd_sim_effect_out_of_range(e, z, d0))
-                                mask |= RSD_SIM_PIX_RANGE;
-                        r->mask[i] = mask;
-
-                        keep = 1 - RSD_CLAMP(e->random_dropout_p, 0.0, 1.0);
-                        if (mask & RSD_SIM_PIX_OCCLUDED)
-                                keep *= 1 - RSD_CLAMP(e->occlusion_shadow_p, 0.0, 1.0);
-                        ir_ret = ir_return(r->ir[i], ci, z);
-                        if (ir_ret < i_cut)
-                                keep *= 1 - rsd_sim_effect_low_albedo_p(e, r->ir[i], ci, z);
-                        if (ci < cos_cut)
-                                keep *= 1 - rsd_sim_effect_grazing_p(e, ci);
-                        if (r->gloss[i] > 0)
-                                keep *= 1 - rsd_sim_effect_specular_p(e, r->gloss[i], ci);
-                        p = 1 - keep;
-                        if ((mask & (RSD_SIM_PIX_BAND | RSD_SIM_PIX_RANGE)) || p >= 1) {
-                                r->disp[i] = r->sigma_d[i] = 0;
-                                r->p_drop[i] = 1;
-                                r->p_thresh[i] = UINT32_MAX;
+                        r->z[i] = base->z[bi];
+                        r->cos_inc[i] = base->cos_inc[bi];
+                        r->dgrad[i] = base->dgrad[bi];
+                        r->ir[i] = base->ir[bi];
+                        r->gloss[i] = base->gloss[bi];
+                        r->mask[i] = base->mask[bi];
+                        memcpy(&r->color[3 * i], &base->color[3 * bi], 3);
+                        r->disp[i] = base->disp[bi];
+                        r->sigma_d[i] = base->sigma_d[bi];
+                        r->p_drop[i] = base->p_drop[bi];
+                        r->p_thresh[i] = base->p_thresh[bi];
+                        if (!(r->mask[i] & RSD_SIM_PIX_HIT) || (r->mask[i] & RSD_SIM_PIX_OCCLUDED))
                                 continue;
+                        /* does the sphere hide this point from the right imager? */
+                        vec3 P = v3_add(c.o, v3_scale(d, r->z[i]));
+                        vec3 D = v3_sub(P, c.o2);
+                        double dlen = sqrt(v3_dot(D, D));
+                        if (isect_prim(&c.xp, c.o2, D, v3_dot(D, D), 1e-9, 1.0 - 1e-4 / dlen, &h)) {
+                                r->mask[i] |= RSD_SIM_PIX_OCCLUDED;
+                                effects_pixel(r, i, u, e, &cut);
                         }
-                        double s = e->axial_noise_s * rsd_sim_effect_low_albedo_noise_factor(e, r->ir[i], ci, z);
-                        double si = rsd_sim_effect_incidence_sigma_d(e, r->dgrad[i]);
-                        r->disp[i] = (float) d0;
-                        r->sigma_d[i] = (float) sqrt(s * s + si * si);
-                        r->p_drop[i] = (float) p;
-                        r->p_thresh[i] = p * 4294967296.0 >= 4294967295.0 ? UINT32_MAX : (uint32_t) (p * 4294967296.0);
                 }
+        }
+        cast_ctx_done(&c);
+        return 0;
 }
 
 void rsd_sim_sphere_rect(const rsd_sim_view *v, const rsd_sim_sphere *sp, rsd_sim_rect *ret) {

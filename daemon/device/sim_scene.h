@@ -75,10 +75,11 @@ typedef struct rsd_sim_scene rsd_sim_scene;
  * the camera, ambient 0.2. Add primitives to build a test scene. */
 int rsd_sim_scene_new(rsd_sim_scene **ret);
 /* A room (floor, ceiling, four walls, far wall 4.5–7.5 m away) with 3–6 boxes, 1–3
- * cylinders and usually a slanted board, all 0.5–4 m from the camera; patchwork albedo with
- * dark and glossy patches; one dark and one glossy object; camera 0.9–1.5 m high, pitched
- * down 6–20°, yawed ±22°. Every visible depth lies in 0.5–9.5 m. Deterministic in
- * (seed, index). */
+ * cylinders and usually a slanted board, placed 0.55–4 m from the camera; patchwork albedo
+ * with dark and glossy patches; one dark and one glossy object; camera 0.9–1.5 m high,
+ * pitched down 6–20°, yawed ±22°. No room corner is deeper than 9.3 m (the far wall moves
+ * in if needed), so every visible depth lies in 0.3–9.3 m. Deterministic in (seed, index),
+ * independent of compiler and optimisation level. */
 int rsd_sim_scene_new_procedural(uint64_t seed, uint32_t index, rsd_sim_scene **ret);
 rsd_sim_scene *rsd_sim_scene_free(rsd_sim_scene *s);   /* NULL-safe, returns NULL */
 
@@ -183,6 +184,7 @@ typedef struct rsd_sim_render {
         rsd_sim_view view;
         rsd_sim_rect rect;
         size_t n;                  /* rect.w·rect.h */
+        size_t cap;                /* pixels allocated */
         /* geometry pass */
         float *z;                  /* metres along the optical axis; 0 where nothing was hit */
         float *cos_inc;            /* |cos θ| between normal and viewing ray */
@@ -201,11 +203,21 @@ typedef struct rsd_sim_render {
 /* rect NULL = the whole view. -EINVAL for an empty or out-of-view rect. */
 int rsd_sim_render_new(const rsd_sim_view *v, const rsd_sim_rect *rect, rsd_sim_render **ret);
 rsd_sim_render *rsd_sim_render_free(rsd_sim_render *r);  /* NULL-safe, returns NULL */
+/* Re-targets r to another rect of its view (contents undefined until rendered), so a
+ * scratch render can be reused per frame. -EINVAL outside the view, -ENOBUFS beyond cap. */
+int rsd_sim_render_set_rect(rsd_sim_render *r, const rsd_sim_rect *rect);
 
 /* Geometry pass: ray casts the scene (plus extra, if not NULL) into r. */
 void rsd_sim_render_scene(rsd_sim_render *r, const rsd_sim_scene *s, const rsd_sim_sphere *extra);
 /* Effects pass: the static part of every effect; sets BAND/RANGE bits, disp, sigma_d, p_*. */
 void rsd_sim_render_effects(rsd_sim_render *r, const rsd_sim_effects *e);
+/* Cheap re-render of r's rect with an extra sphere added to the scene base was rendered
+ * from (base: the whole view, geometry and effects passes done): pixels the sphere covers
+ * are cast in full, the others copy base and only test whether the sphere hides them from
+ * the right imager; runs the effects pass where something changed. Gives the same result as
+ * rsd_sim_render_scene(r, s, sp) + rsd_sim_render_effects(r, e). -EINVAL, -ENOMEM. */
+int rsd_sim_render_overlay(rsd_sim_render *r, const rsd_sim_render *base, const rsd_sim_scene *s,
+                           const rsd_sim_sphere *sp, const rsd_sim_effects *e);
 /* The image rect an extra sphere can change (its projection, plus its occlusion shadow on
  * the left), clipped to the view; w = 0 if it is not in view. */
 void rsd_sim_sphere_rect(const rsd_sim_view *v, const rsd_sim_sphere *sp, rsd_sim_rect *ret);

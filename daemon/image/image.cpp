@@ -105,3 +105,70 @@ extern "C" int rsd_png_decode(const uint8_t *buf, size_t len, int *ret_width, in
                 return -ENOMEM;
         }
 }
+
+// ---- Consolidation helpers -------------------------------------------------------------
+
+extern "C" int rsd_image_close_disk(const uint8_t *mask, uint8_t *ret, int width, int height,
+                                    int diameter) {
+        if (!mask || !ret || width <= 0 || height <= 0 || diameter < 1 || diameter > 1023)
+                return -EINVAL;
+        try {
+                // Our own disk rather than MORPH_ELLIPSE, whose 15×15 differs from the
+                // x² + y² <= r² disk that the thesis code's scikit-image/scipy use.
+                cv::Mat k(diameter, diameter, CV_8UC1);
+                double c = (diameter - 1) / 2.0;
+                for (int i = 0; i < diameter; i++)
+                        for (int j = 0; j < diameter; j++)
+                                k.at<uchar>(i, j) = (i - c) * (i - c) + (j - c) * (j - c) <= c * c + 1e-9;
+                cv::Mat in(height, width, CV_8UC1, const_cast<uint8_t *>(mask)), bin, pad, out;
+                cv::compare(in, 0, bin, cv::CMP_NE);   // 0/255
+                // Outside the image is "not in the mask": pad by more than the radius, so
+                // neither operation sees OpenCV's own border (+inf for erosion, which would
+                // close every thin valid strip along the image border).
+                int m = diameter;
+                cv::copyMakeBorder(bin, pad, m, m, m, m, cv::BORDER_CONSTANT, cv::Scalar(0));
+                cv::morphologyEx(pad, out, cv::MORPH_CLOSE, k);
+                cv::Mat dst(height, width, CV_8UC1, ret);
+                cv::threshold(out(cv::Rect(m, m, width, height)), dst, 0, 1, cv::THRESH_BINARY);
+                if (dst.data != ret)
+                        return -EIO;
+                return 0;
+        } catch (const cv::Exception &) {
+                return -EIO;
+        } catch (const std::bad_alloc &) {
+                return -ENOMEM;
+        }
+}
+
+extern "C" int rsd_image_median_blur_f32(const float *src, float *ret, int width, int height,
+                                         int ksize) {
+        if (!src || !ret || width <= 0 || height <= 0 || (ksize != 3 && ksize != 5))
+                return -EINVAL;
+        try {
+                cv::Mat in(height, width, CV_32FC1, const_cast<float *>(src)), out;
+                cv::medianBlur(in, out, ksize);
+                std::memcpy(ret, out.ptr<float>(0), (size_t)width * height * sizeof(float));
+                return 0;
+        } catch (const cv::Exception &) {
+                return -EIO;
+        } catch (const std::bad_alloc &) {
+                return -ENOMEM;
+        }
+}
+
+extern "C" int rsd_image_rgb_to_gray(const uint8_t *rgb, uint8_t *ret, int width, int height) {
+        if (!rgb || !ret || width <= 0 || height <= 0)
+                return -EINVAL;
+        try {
+                cv::Mat in(height, width, CV_8UC3, const_cast<uint8_t *>(rgb));
+                cv::Mat out(height, width, CV_8UC1, ret);
+                cv::cvtColor(in, out, cv::COLOR_RGB2GRAY);
+                if (out.data != ret)
+                        return -EIO;   // OpenCV reallocated: shape mismatch, cannot happen
+                return 0;
+        } catch (const cv::Exception &) {
+                return -EIO;
+        } catch (const std::bad_alloc &) {
+                return -ENOMEM;
+        }
+}

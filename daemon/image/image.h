@@ -22,6 +22,22 @@ int rsd_png_encode_rgb8(const uint8_t *rgb, int width, int height, int level,
 int rsd_png_decode(const uint8_t *buf, size_t len, int *ret_width, int *ret_height,
                    int *ret_channels, int *ret_bits, void **ret);
 
+/* ---- Consolidation helpers (daemon/consolidate). Buffers are row-major, unpadded. ---- */
+
+/* Binary closing (dilate, then erode) of mask (non-zero = set) with a disk of the given
+ * diameter: the pixels (i, j) of a diameter×diameter square with (i−c)² + (j−c)² <= r²,
+ * c = r = (diameter − 1)/2 (scikit-image's disk(7) for 15). Outside the image counts as
+ * not in the mask (as if zero-padded): the closing is a superset of the mask, and a thin
+ * unset strip along the image border stays unset. ret is 0/1 and may be mask. */
+int rsd_image_close_disk(const uint8_t *mask, uint8_t *ret, int width, int height, int diameter);
+
+/* Median filter of a float image, ksize 3 or 5 (OpenCV's limit for float), replicated
+ * border. ret may be src. */
+int rsd_image_median_blur_f32(const float *src, float *ret, int width, int height, int ksize);
+
+/* Packed RGB8 to grey, 0.299 R + 0.587 G + 0.114 B rounded (OpenCV, as MATLAB rgb2gray). */
+int rsd_image_rgb_to_gray(const uint8_t *rgb, uint8_t *ret, int width, int height);
+
 #ifdef __cplusplus
 }
 #endif

@@ -48,6 +48,10 @@ struct rsd_recorder {
         uint8_t *ref;
         encode_job *held[PREVIEW_REF_FRAMES];
         int n_held;
+        /* Encoded frames waiting for their predecessors: frames are stored strictly in
+         * index order, so the stored frames of a scene that ends early are a prefix. */
+        encode_job *ready[MAX_IN_FLIGHT];
+        int next_store;
 };
 
 double rsd_motion_fraction(const uint8_t *rgb, const uint8_t *ref, int n, int threshold) {
@@ -127,6 +131,13 @@ static void recorder_finish(rsd_recorder *r, const char *state, const char *reas
                 r->in_flight--;
         }
         r->n_held = 0;
+        for (int i = 0; i < MAX_IN_FLIGHT; i++) {   /* encoded but not yet stored */
+                if (r->ready[i]) {
+                        job_free(r->ready[i]);
+                        r->ready[i] = NULL;
+                        r->in_flight--;
+                }
+        }
         char why[512];
         int k = rsd_store_scene_finish(d->store, r->scene_id, state, reason, r->dropped);
         if (k < 0) {
@@ -159,14 +170,32 @@ static void encode_work(uv_work_t *w) {
                                              &j->color_len);
 }
 
+static void store_ready(rsd_recorder *r);
+
 static void encode_done(uv_work_t *w, int status) {
         encode_job *j = w->data;
         rsd_recorder *r = j->rec;
-        if (!r->finished) {
-                if (j->err < 0 || status < 0) {
+        if (status < 0 && j->err == 0)
+                j->err = -EIO;
+        if (r->finished) {
+                r->in_flight--;
+                job_free(j);
+        } else {
+                r->ready[j->index % MAX_IN_FLIGHT] = j;
+                store_ready(r);
+        }
+        recorder_free_if_idle(r);
+}
+
+/* Stores the encoded frames that are next in index order. */
+static void store_ready(rsd_recorder *r) {
+        encode_job *j;
+        while (!r->finished && (j = r->ready[r->next_store % MAX_IN_FLIGHT]) && j->index == r->next_store) {
+                r->ready[r->next_store % MAX_IN_FLIGHT] = NULL;
+                r->next_store++;
+                if (j->err < 0) {
                         char why[128];
-                        snprintf(why, sizeof(why), "encoding frame %d failed: %s", j->index,
-                                 strerror(-(j->err < 0 ? j->err : EIO)));
+                        snprintf(why, sizeof(why), "encoding frame %d failed: %s", j->index, strerror(-j->err));
                         recorder_finish(r, "failed", why);
                 } else {
                         rsd_stored_frame f = {
@@ -193,10 +222,9 @@ static void encode_done(uv_work_t *w, int status) {
                                 }
                         }
                 }
+                r->in_flight--;
+                job_free(j);
         }
-        r->in_flight--;
-        job_free(j);
-        recorder_free_if_idle(r);
 }
 
 static void queue_job(rsd_recorder *r, encode_job *j) {
@@ -377,11 +405,11 @@ void rsd_recorder_camera_event(rsd_daemon *d, rsd_camera_event ev, int err) {
                 return;
         char why[256];
         if (ev == RSD_CAMERA_DETACHED)
-                snprintf(why, sizeof(why), "the camera was unplugged after %d of %d frames", r->accepted,
-                         r->total);
+                snprintf(why, sizeof(why), "the camera was unplugged; %d of %d frames were recorded",
+                         r->stored, r->total);
         else
-                snprintf(why, sizeof(why), "the camera stream failed after %d of %d frames: %s", r->accepted,
-                         r->total, strerror(err < 0 ? -err : EIO));
+                snprintf(why, sizeof(why), "the camera stream failed (%s); %d of %d frames were recorded",
+                         strerror(err < 0 ? -err : EIO), r->stored, r->total);
         recorder_finish(r, "failed", why);
         recorder_free_if_idle(r);
 }

@@ -77,6 +77,7 @@ TOO_LARGE = -32006
 UNSUPPORTED_MODE = -32007
 CANCELLED = -32008
 SHUTTING_DOWN = -32009
+TOO_MANY_CLIENTS = -32010
 
 ERROR_NAMES = {
     PARSE_ERROR: "parse_error",
@@ -93,6 +94,7 @@ ERROR_NAMES = {
     UNSUPPORTED_MODE: "unsupported_mode",
     CANCELLED: "cancelled",
     SHUTTING_DOWN: "shutting_down",
+    TOO_MANY_CLIENTS: "too_many_clients",
 }
 
 ISO8601_RE = re.compile(r"^\d{4}-\d\d-\d\dT\d\d:\d\d:\d\d\.\d{3}Z$")
@@ -354,7 +356,7 @@ class Daemon:
         if not self.socket_activation and not os.path.exists(self.sock):
             self._fail_start("READY=1 sent but %s does not exist" % self.sock)
 
-    def signal(self, sig):
+    def send_signal(self, sig):
         self.proc.send_signal(sig)
 
     def wait(self, timeout=T_START):
@@ -387,7 +389,7 @@ class Daemon:
                 self.returncode = self.proc.wait()
                 self._after_exit()
             return self.returncode
-        self.signal(sig)
+        self.send_signal(sig)
         return self.wait(timeout)
 
     def kill(self):

@@ -81,7 +81,11 @@ class BadRequests(RsdTestCase):
         self.assertEqual(self.c.call("daemon.status")["pid"], self.d.pid)
 
     def test_method_not_found(self):
-        for method in ("no.such.method", "daemon.Status", "", "scene.record "):
+        # an empty method name: a string, yet no method; the contract allows either code
+        resp = self.c.request("", {}, id=76)
+        self.assertIn(resp.get("error", {}).get("code"), (METHOD_NOT_FOUND, INVALID_REQUEST), resp)
+        self.assertEqual(resp.get("id"), 76, resp)
+        for method in ("no.such.method", "daemon.Status", "scene.record ", "scene"):
             resp = self.c.request(method, {}, id=77)
             self.assertRpcError(resp, METHOD_NOT_FOUND, id=77, msg="method %r" % method)
             self.still_served("unknown method")
@@ -237,6 +241,26 @@ class OversizeLine(RsdTestCase):
         big2.read_until_closed()
         self.assertEqual(other.call("daemon.status")["pid"], d.pid)
         self.assertEqual(c.call("daemon.status")["pid"], d.pid, "an unrelated client was affected")
+
+
+class TooManyClients(RsdTestCase):
+    def test_max_clients(self):
+        d = self.start_daemon(extra_args=["--max-clients", "2"])
+        a = self.client(d)
+        b = self.client(d)
+        self.assertEqual(a.call("daemon.status")["clients"], 2)
+        extra = RpcClient(d.sock)
+        self.addCleanup(extra.close)
+        r = extra.read_message()
+        self.assertRpcError(r, rsdtest.TOO_MANY_CLIENTS, id=None)
+        extra.read_until_closed()
+        self.assertEqual(a.call("daemon.status")["clients"], 2)
+        self.assertEqual(b.call("daemon.status")["pid"], d.pid)
+        # a slot frees up when a client leaves
+        b.close()
+        rsdtest.poll_until(lambda: a.call("daemon.status")["clients"] == 1, what="clients == 1")
+        with d.client() as c:
+            self.assertEqual(c.call("daemon.status")["clients"], 2)
 
 
 if __name__ == "__main__":

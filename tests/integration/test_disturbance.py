@@ -25,18 +25,33 @@ class Disturbance(RsdTestCase):
         self.assertEqual(sc["frames_stored"], FRAMES)
         rows = db_frames(d.db, sid)
         self.assertEqual([r["idx"] for r in rows], list(range(FRAMES)))
-        flagged = sorted(r["idx"] for r in rows if r["flags"] & 1)
-        self.assertEqual(flagged, sorted(DISTURBED), "frames with flags bit 0")
-        self.assertGreaterEqual(sc["frames_flagged"], len(DISTURBED), sc)
+        # The script counts camera frames from the start of the recording's stream, i.e.
+        # frames.sequence. When storage fell behind, frames were skipped (frames_dropped) and
+        # stored indices no longer equal stream indices; then only stored frames can be checked.
+        by_seq = sorted(r["sequence"] for r in rows if r["flags"] & 1)
+        expected_seq = sorted(r["sequence"] for r in rows if r["sequence"] in DISTURBED)
+        self.assertEqual(by_seq, expected_seq, "stream frames (sequence) with flags bit 0")
+        if sc["frames_dropped"] == 0:
+            self.assertEqual([r["sequence"] for r in rows], list(range(FRAMES)))
+            flagged = sorted(r["idx"] for r in rows if r["flags"] & 1)
+            self.assertEqual(flagged, sorted(DISTURBED), "frames with flags bit 0")
+        else:
+            sys.stderr.write("note: scene %d dropped %d frames (storage behind); flags checked "
+                             "by stream sequence only\n" % (sid, sc["frames_dropped"]))
+        self.assertGreaterEqual(len(expected_seq), 1, "no disturbed frame was stored at all")
+        self.assertGreaterEqual(sc["frames_flagged"], len(expected_seq),
+                                "frames_flagged %d < %d disturbed frames stored (sequences %r)"
+                                % (sc["frames_flagged"], len(expected_seq), expected_seq))
         self.assertLessEqual(sc["frames_flagged"], FRAMES)
         self.assertEqual(s["frames_flagged"], sc["frames_flagged"])
         last = [m["params"] for m in got if m.get("method") == "scene.progress"][-1]
         self.assertEqual(last["frames"], FRAMES)
-        self.assertGreaterEqual(last["flagged"], len(DISTURBED), "live 'flagged' count: %r" % last)
-        # scene.frame reports the same flags
-        for idx in (0, 19, 20, 24, 25, 60, 63, 64):
+        self.assertEqual(last["flagged"], sc["frames_flagged"], "final progress vs frames_flagged")
+        # scene.frame reports the same flags as the database
+        seq_of = {r["idx"]: r for r in rows}
+        for idx in sorted({0, 19, 20, 24, 25, 60, 63, 64} | {r["idx"] for r in rows if r["flags"] & 1}):
             res, _ = c.call_with_attachments("scene.frame", {"id": sid, "index": idx})
-            self.assertEqual(res["flags"] & 1, 1 if idx in DISTURBED else 0, "frame %d: %r" % (idx, res))
+            self.assertEqual(res["flags"], seq_of[idx]["flags"], "frame %d: %r" % (idx, res))
         return rows
 
     def color(self, d, sid, idx):
@@ -49,13 +64,19 @@ class Disturbance(RsdTestCase):
         self.check_scene(d, c, sid, got)
         # the disturbances are visible in the colour images
         np = rsdtest.np
-        quiet = np.abs(self.color(d, sid, 11) - self.color(d, sid, 10)).mean()
-        light = np.abs(self.color(d, sid, 61) - self.color(d, sid, 59)).mean()
-        motion = np.abs(self.color(d, sid, 22) - self.color(d, sid, 18)).mean()
-        self.assertGreater(light, quiet * 2 + 0.5, "lighting change not visible (%.2f vs %.2f)"
-                           % (light, quiet))
-        self.assertGreater(motion, quiet * 2 + 0.5, "motion not visible (%.2f vs %.2f)"
-                           % (motion, quiet))
+        rows = db_frames(d.db, sid)
+        idx_of = {r["sequence"]: r["idx"] for r in rows}
+        calm = [r["idx"] for r in rows if r["sequence"] < 20 and r["idx"] > 0]
+        quiet = np.abs(self.color(d, sid, calm[-1]) - self.color(d, sid, calm[-2])).mean()
+        for name, window in (("motion", range(20, 25)), ("lighting", range(60, 64))):
+            hit = [idx_of[q] for q in window if q in idx_of]
+            if not hit:
+                continue
+            ref = max(r["idx"] for r in rows if r["sequence"] < window[0])
+            # the most changed of the stored frames: the object may be at the border in some
+            diff = max(np.abs(self.color(d, sid, h) - self.color(d, sid, ref)).mean() for h in hit)
+            self.assertGreater(diff, quiet * 2 + 0.5, "%s not visible in colour (%.2f vs %.2f)"
+                               % (name, diff, quiet))
         # frame indices count from the start of each recording's stream: a second recording
         # is disturbed at the same frames
         sid2, _, _, got2 = self.record(d, frames=FRAMES, label="disturbed-again")

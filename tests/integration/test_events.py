@@ -6,13 +6,15 @@ import sys
 sys.dont_write_bytecode = True
 import json
 import os
+import re
 import signal
 import subprocess
+import time
 import unittest
 
 import rsdtest
 from rsdtest import (BUSY, INVALID_PARAMS, INVALID_STATE, NOT_FOUND, RsdTestCase, RpcClient,
-                     db_frame_count, db_scene, summarize)
+                     db_frame_count, db_frames, db_scene, summarize)
 
 PROGRESS_FIELDS = ("scene_id", "frames", "total", "dropped", "flagged", "elapsed_s", "eta_s", "fps")
 
@@ -76,6 +78,12 @@ class Events(RsdTestCase):
         self.assertCallFails(other, "scene.cancel", {"id": sid}, INVALID_STATE)
         self.assertCallFails(other, "scene.cancel", {"id": 987654}, NOT_FOUND)
 
+        # deleting a scene is a state change too
+        self.assertEqual(other.call("scene.delete", {"id": sid}), {"deleted": sid})
+        got = c.collect_until(lambda m: m.get("method") == "scene.state")
+        self.assertEqual((got[-1]["params"]["scene_id"], got[-1]["params"]["state"]), (sid, "deleted"),
+                         summarize(got))
+
         # subscribing again replaces the topic set
         self.assertEqual(c.call("events.subscribe", {"topics": ["camera"]})["topics"], ["camera"])
         self.record(d, frames=5)
@@ -101,6 +109,8 @@ class Events(RsdTestCase):
         self.assertGreaterEqual(n, 5)
         self.assertEqual(db_scene(d.db, sid)["frames_stored"], n)
         self.assertEqual(s["frames"], n)
+        self.assertEqual([r["idx"] for r in db_frames(d.db, sid)], list(range(n)),
+                         "gaps in the stored frames of the cancelled scene")
         self.assertIsNone(other.call("daemon.status")["recording"])
         # the camera is free again
         self.record(d, frames=5)
@@ -153,7 +163,7 @@ class Events(RsdTestCase):
         self.assertIn("cancelled", out, "monitor output:\n%s\nstderr:\n%s" % (out, err))
 
 
-class SlowSubscriber(RsdTestCase):
+class BoundedQueues(RsdTestCase):
     def test_never_reading_client_is_disconnected(self):
         limit = 4096
         d = self.start_daemon(extra_args=["--client-queue-limit", str(limit)])
@@ -194,9 +204,64 @@ class SlowSubscriber(RsdTestCase):
                          "the slow client's events are not a prefix of the full sequence")
         rsdtest.poll_until(lambda: good.call("daemon.status")["clients"] == 1,
                            what="the disconnected slow client to stop counting in daemon.status")
+        # "(logged)": a warning or worse about it
+        self.assertTrue([l for l in d.log().splitlines() if re.match(r"^<[0-4]>", l)
+                         and re.search(r"(?i)client", l)],
+                        "the disconnection of the slow client was not logged as a warning")
         # and a new client is fine
         with d.client() as k:
             self.assertEqual(k.call("daemon.status")["pid"], d.pid)
+
+    def test_pipelining_client_does_not_grow_the_daemon(self):
+        """A client that pipelines requests for big answers and does not read them must not
+        make rsdd queue them all: it is paused (backpressure) or disconnected."""
+        limit = 1 << 20
+        d = self.start_daemon(extra_args=["--client-queue-limit", str(limit)])
+        sid, _, _, _ = self.record(d, frames=2, label="hog")
+        other = self.client(d)
+        hog = self.client(d)
+        self.assertEqual(hog.call("scene.frame", {"id": sid, "index": 0})["index"], 0)
+        base = vm_kib(d.pid, "VmRSS")
+        n = 300   # 300 answers of 424*240*5 bytes = 150 MB if all were queued
+        hog.send_raw(b"".join(json.dumps({"jsonrpc": "2.0", "id": 10 + i, "method": "scene.frame",
+                                          "params": {"id": sid, "index": i % 2}}).encode() + b"\n"
+                              for i in range(n)))
+        # let rsdd do all it will with them: until its memory stops changing (or clearly
+        # runs away)
+        grow_limit = 64 * 1024   # KiB
+        last, stable_since = None, None
+        deadline = time.monotonic() + 20
+        while time.monotonic() < deadline:
+            other.call("daemon.status")
+            rss = vm_kib(d.pid, "VmRSS")
+            if rss - base > grow_limit:
+                break
+            if rss != last:
+                last, stable_since = rss, time.monotonic()
+            elif time.monotonic() - stable_since > 1.0:
+                break
+            time.sleep(0.1)
+        peak = vm_kib(d.pid, "VmHWM")
+        self.assertLess(peak - base, grow_limit,
+                        "rsdd grew by %d MiB queueing answers for a client that does not read "
+                        "(--client-queue-limit %d)" % ((peak - base) // 1024, limit))
+        # if it was only paused, it still answers everything, in order
+        try:
+            for i in range(n):
+                r = hog.read_message()
+                self.assertEqual(r.get("id"), 10 + i)
+                self.assertEqual(len(r["_attachments"]), 2)
+        except rsdtest.ConnectionClosed:
+            pass   # disconnected instead: fine
+        self.assertEqual(other.call("daemon.status")["pid"], d.pid)
+
+
+def vm_kib(pid, field):
+    with open("/proc/%d/status" % pid) as f:
+        for line in f:
+            if line.startswith(field + ":"):
+                return int(line.split()[1])
+    raise AssertionError("no %s in /proc/%d/status" % (field, pid))
 
 
 if __name__ == "__main__":

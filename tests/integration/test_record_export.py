@@ -485,16 +485,23 @@ class Determinism(RsdTestCase):
 
     def frames_of(self, seed):
         d = self.start_daemon(seed=seed)
-        sid, _, _, _ = self.record(d, frames=4, label="seed")
-        out = [db_frame_blobs(d.db, sid, i) for i in range(4)]
+        sid, _, _, _ = self.record(d, frames=6, label="seed")
+        out = {r["sequence"]: (bytes(r["depth_png"]), bytes(r["color_png"]))
+               for r in db_query(d.db, "SELECT sequence, depth_png, color_png FROM frames "
+                                 "WHERE scene_id = ?", (sid,))}
         d.stop()
         return out
 
     def test_same_seed_same_bytes(self):
         a, b, c = self.frames_of(7), self.frames_of(7), self.frames_of(8)
-        self.assertTrue(a == b, "two daemons with --sim-seed 7 recorded different frames")
-        self.assertFalse([x[0] for x in a] == [x[0] for x in c],
-                         "--sim-seed 7 and 8 recorded identical depth")
+        # compare stream frames (sequence): storage may have skipped different ones
+        common = sorted(set(a) & set(b))
+        self.assertGreaterEqual(len(common), 2, (sorted(a), sorted(b)))
+        for q in common:
+            self.assertTrue(a[q] == b[q], "two daemons with --sim-seed 7 recorded different "
+                            "bytes for stream frame %d" % q)
+        q = sorted(set(a) & set(c))[0]
+        self.assertNotEqual(a[q][0], c[q][0], "--sim-seed 7 and 8 recorded identical depth")
 
 
 if __name__ == "__main__":

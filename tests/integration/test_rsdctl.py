@@ -33,9 +33,18 @@ class ExitCodes(RsdTestCase):
         self.assertEqual(self.client(d).call("scene.list")["total"], 0)
         # 2: nobody listening
         missing = os.path.join(d.dir, "nobody.sock")
-        res = rsdtest.rsdctl(["status"], socket_path=missing)
-        self.assertEqual(res.rc, 2, repr(res))
-        self.assertTrue(res.stderr.strip(), repr(res))
+        for args in (["device", "list"], ["scene", "list"], ["scene", "record", "--frames", 1]):
+            res = rsdtest.rsdctl(args, socket_path=missing)
+            self.assertEqual(res.rc, 2, repr(res))
+            self.assertTrue(res.stderr.strip(), repr(res))
+
+    def test_status_cannot_connect(self):
+        # `status` is the exception (conventions, systemctl-like): 3 = "rsdd is not running".
+        d = rsdtest.Daemon()   # only for its temporary directory
+        self.addCleanup(d.remove)
+        res = rsdtest.rsdctl(["status"], socket_path=os.path.join(d.dir, "nobody.sock"))
+        self.assertEqual(res.rc, 3, repr(res))
+        self.assertIn("not running", res.stderr)
 
     def test_protocol_error(self):
         # A peer that is not rsdd: it answers with a line that is not JSON.

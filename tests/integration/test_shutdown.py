@@ -4,6 +4,7 @@ progress ends 'failed' with its frames kept."""
 import sys
 
 sys.dont_write_bytecode = True
+import re
 import signal
 import unittest
 
@@ -25,8 +26,15 @@ class Shutdown(RsdTestCase):
         self.assertEqual(c.call("daemon.status")["pid"], d.pid)
         self.assertEqual(d.stop(signal.SIGTERM), 0, "exit status after SIGTERM")
         self.check_notify(d)
+        self.assertTrue([l for l in d.notify_lines() if l.startswith("STATUS=")],
+                        "no STATUS= on $NOTIFY_SOCKET: %r" % d.notify_lines())
         # connected clients see the connection end
         c.read_until_closed()
+        # every log line carries a syslog priority prefix
+        lines = [l for l in d.log().splitlines() if l and not l.startswith("=== start")]
+        self.assertTrue(lines, "rsdd logged nothing")
+        bad = [l for l in lines if not re.match(r"^<[0-7]>", l)]
+        self.assertEqual(bad, [], "log lines without a <N> prefix")
 
     def test_sigint_idle(self):
         d = self.start_daemon()

@@ -92,11 +92,43 @@ class Unplug(RsdTestCase):
                          and m["params"].get("state") == "failed"], summarize(seen))
         self.assertEqual(other.sync(), [], "an unsubscribed client got notifications")
 
-        # a new recording after the replug works (shorter than the unplug point, which
-        # counts from the start of each recording's stream)
-        sid2, final, _, _ = self.record(d, frames=30, label="after-replug")
+        # a new recording after the replug works (the unplug fault is spent)
+        sid2, final, _, _ = self.record(d, frames=100, label="after-replug")
         self.assertEqual(final["state"], "complete")
-        self.assertEqual(db_frame_count(d.db, sid2), 30)
+        self.assertEqual(db_frame_count(d.db, sid2), 100)
+
+    def test_stored_frames_contiguous_after_unplug(self):
+        """Whatever was in flight when the camera went away: the stored frames of a failed
+        scene are 0..frames_stored-1 (repeated, since it depends on encoding order)."""
+        # unplug faults fire once per camera ("unplug@30,unplug@30" unplugs two recordings)
+        n = 12
+        d = self.start_daemon(extra_args=["--sim-disturb", ",".join(["unplug@30"] * n),
+                                          "--sim-replug-ms", "100"])
+        c = self.client(d)
+        bad = []
+        for i in range(n):
+            rsdtest.poll_until(lambda: c.call("daemon.status")["camera"]["state"] == "attached",
+                               what="the camera to come back")
+            sid, final, _, _ = self.record(d, frames=100, label="unplug-%d" % i, expect="failed")
+            rows = [r["idx"] for r in db_frames(d.db, sid)]
+            sc = db_scene(d.db, sid)
+            if rows != list(range(len(rows))) or sc["frames_stored"] != len(rows):
+                top = max(rows) if rows else -1
+                missing = [x for x in range(top + 1) if x not in rows]
+                bad.append("scene %d: frames_stored %d, %d rows, idx %s missing of 0..%d, reason %r"
+                           % (sid, sc["frames_stored"], len(rows), missing, top, sc["reason"]))
+        if bad:
+            self.fail("%d of %d failed scenes have gaps in their stored frames:\n%s"
+                      % (len(bad), n, "\n".join(bad)))
+
+    def test_rsdctl_record_reports_the_failure(self):
+        d = self.start_daemon(extra_args=["--sim-disturb", "unplug@20", "--sim-replug-ms", "100"])
+        res = d.rsdctl("scene", "record", "--frames", 100, "--label", "ctl-unplug")
+        self.assertEqual(res.rc, 1, "a failed recording: %r" % res)
+        self.assertRegex(res.stdout + res.stderr, r"(?i)unplug|detach|camera", repr(res))
+        with d.client() as c:
+            lst = c.call("scene.list", {"label": "ctl-unplug"})
+            self.assertEqual([s["state"] for s in lst["scenes"]], ["failed"])
 
 
 if __name__ == "__main__":

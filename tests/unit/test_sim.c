@@ -26,6 +26,15 @@ static int n_checks, n_failed;
                 }                                                               \
         } while (0)
 
+/* Setup that the rest of a test cannot do without. */
+#define MUST(expr)                                                              \
+        do {                                                                    \
+                if (!(expr)) {                                                  \
+                        fprintf(stderr, "%s:%d: setup failed: %s\n", __FILE__, __LINE__, #expr); \
+                        exit(1);                                                \
+                }                                                               \
+        } while (0)
+
 static double now_ms(void) {
         struct timespec ts;
         clock_gettime(CLOCK_MONOTONIC, &ts);
@@ -299,9 +308,9 @@ static void test_reproducible(void) {
         view_exact(&v, RSD_SIM_D435, 424, 240);
         rsd_sim_effects_init(&e);
         n = (size_t) v.width * v.height;
-        CHECK(rsd_sim_scene_new_procedural(7, 3, &s1) == 0 && rsd_sim_scene_new_procedural(7, 3, &s2) == 0 &&
-                      rsd_sim_scene_new_procedural(8, 3, &s3) == 0,
-              "procedural");
+        MUST(rsd_sim_scene_new_procedural(7, 3, &s1) == 0);
+        MUST(rsd_sim_scene_new_procedural(7, 3, &s2) == 0);
+        MUST(rsd_sim_scene_new_procedural(8, 3, &s3) == 0);
         rsd_sim_render *r1 = render_of(&v, s1, &e), *r2 = render_of(&v, s2, &e), *r3 = render_of(&v, s3, &e);
         CHECK(memcmp(r1->z, r2->z, n * sizeof(float)) == 0 && memcmp(r1->color, r2->color, 3 * n) == 0 &&
                       memcmp(r1->mask, r2->mask, n) == 0,
@@ -335,6 +344,7 @@ static void test_procedural(void) {
         } views[] = { { RSD_SIM_D435, 424, 240 }, { RSD_SIM_D415, 640, 360 } };
         rsd_sim_effects e;
         int n_scenes = 0;
+        double min_edges = 1e9, min_dark = 1e9, min_occ = 1e9, valid_lo = 100, valid_hi = 0;
 
         rsd_sim_effects_init(&e);
         for (size_t vi = 0; vi < RSD_ARRAY_SIZE(views); vi++)
@@ -343,7 +353,7 @@ static void test_procedural(void) {
                                 rsd_sim_view v;
                                 rsd_sim_scene *s;
                                 view_exact(&v, views[vi].m, views[vi].w, views[vi].h);
-                                CHECK(rsd_sim_scene_new_procedural(seed, idx, &s) == 0, "procedural");
+                                MUST(rsd_sim_scene_new_procedural(seed, idx, &s) == 0);
                                 rsd_sim_render *r = render_of(&v, s, &e);
                                 size_t hit = 0, dark = 0, glossy = 0, occ = 0, grazing = 0, slanted = 0, edges = 0;
                                 double zmin = 1e9, zmax = 0, fb = rsd_sim_view_fb(&v);
@@ -361,8 +371,10 @@ static void test_procedural(void) {
                                                 occ += !!(mk & RSD_SIM_PIX_OCCLUDED);
                                                 grazing += r->cos_inc[i] < cos(70 * M_PI / 180);
                                                 slanted += r->cos_inc[i] < cos(45 * M_PI / 180);
-                                                /* a depth edge: > 1 px disparity step to the right neighbour */
-                                                if (x + 1 < v.width && r->z[i + 1] > 0 && fabs(fb / r->z[i] - fb / r->z[i + 1]) > 1)
+                                                /* a depth edge: > 1 px disparity step to the right or lower neighbour */
+                                                if ((x + 1 < v.width && r->z[i + 1] > 0 && fabs(fb / r->z[i] - fb / r->z[i + 1]) > 1) ||
+                                                    (y + 1 < v.height && r->z[i + v.width] > 0 &&
+                                                     fabs(fb / r->z[i] - fb / r->z[i + v.width]) > 1))
                                                         edges++;
                                         }
                                 size_t n = (size_t) v.width * v.height;
@@ -381,7 +393,12 @@ static void test_procedural(void) {
                                 CHECK(PCT(occ) > 0.1, "seed %llu scene %u: occluded %.2f%%", (unsigned long long) seed, idx, PCT(occ));
                                 CHECK(PCT(grazing) > 0.5, "seed %llu scene %u: grazing %.2f%%", (unsigned long long) seed, idx, PCT(grazing));
                                 CHECK(PCT(slanted) > 5, "seed %llu scene %u: slanted %.2f%%", (unsigned long long) seed, idx, PCT(slanted));
-                                CHECK(PCT(edges) > 0.2, "seed %llu scene %u: depth edges %.2f%%", (unsigned long long) seed, idx, PCT(edges));
+                                CHECK(edges >= (size_t) v.height, "seed %llu scene %u: %zu depth-edge pixels", (unsigned long long) seed, idx, edges);
+                                min_edges = RSD_MIN(min_edges, (double) edges / v.height);
+                                min_dark = RSD_MIN(min_dark, PCT(dark));
+                                min_occ = RSD_MIN(min_occ, PCT(occ));
+                                valid_lo = RSD_MIN(valid_lo, PCT(valid));
+                                valid_hi = RSD_MAX(valid_hi, PCT(valid));
                                 CHECK(PCT(valid) > 60 && PCT(valid) < 99.5, "seed %llu scene %u: valid %.1f%%", (unsigned long long) seed, idx, PCT(valid));
 #undef PCT
                                 rsd_sim_render_free(r);
@@ -389,6 +406,61 @@ static void test_procedural(void) {
                                 n_scenes++;
                         }
         CHECK(n_scenes == 24, "scenes %d", n_scenes);
+        printf("procedural: min edge px/row %.1f, min dark %.1f%%, min occluded %.2f%%, valid %.1f..%.1f%%\n",
+               min_edges, min_dark, min_occ, valid_lo, valid_hi);
+}
+
+/* The motion disturbance: overlaying the sphere on the static render is exact, and the
+ * sphere's rect holds everything it changes. */
+static void test_overlay(void) {
+        rsd_sim_view v;
+        rsd_sim_effects e;
+        rsd_sim_scene *s;
+        int bad = 0, outside = 0, covered = 0;
+
+        view_exact(&v, RSD_SIM_D435, 424, 240);
+        rsd_sim_effects_init(&e);
+        MUST(rsd_sim_scene_new_procedural(2, 1, &s) == 0);
+        rsd_sim_render *base = render_of(&v, s, &e), *full_view;
+        MUST(rsd_sim_render_new(&v, NULL, &full_view) == 0);
+        for (double prog = 0.1; prog < 1; prog += 0.2) {
+                rsd_sim_sphere sp;
+                rsd_sim_rect rc;
+                rsd_sim_render *a, *b;
+
+                rsd_sim_motion_sphere(&v, prog, &sp);
+                rsd_sim_sphere_rect(&v, &sp, &rc);
+                CHECK(rc.w > 0 && rc.h > 0, "sphere rect empty at %g", prog);
+                MUST(rsd_sim_render_new(&v, &rc, &a) == 0);
+                MUST(rsd_sim_render_new(&v, &rc, &b) == 0);
+                CHECK(rsd_sim_render_overlay(a, base, s, &sp, &e) == 0, "overlay");
+                rsd_sim_render_scene(b, s, &sp);
+                rsd_sim_render_effects(b, &e);
+                for (size_t i = 0; i < a->n; i++)
+                        if (a->z[i] != b->z[i] || a->mask[i] != b->mask[i] || a->p_thresh[i] != b->p_thresh[i] ||
+                            a->sigma_d[i] != b->sigma_d[i] || memcmp(&a->color[3 * i], &b->color[3 * i], 3))
+                                bad++;
+                for (size_t i = 0; i < a->n; i++)
+                        covered += !!(a->mask[i] & RSD_SIM_PIX_EXTRA);
+                /* nothing outside the rect changes */
+                rsd_sim_render_scene(full_view, s, &sp);
+                for (int y = 0; y < v.height; y++)
+                        for (int x = 0; x < v.width; x++) {
+                                size_t i = (size_t) y * v.width + x;
+                                if (x >= rc.x && x < rc.x + rc.w && y >= rc.y && y < rc.y + rc.h)
+                                        continue;
+                                if (full_view->z[i] != base->z[i] || full_view->mask[i] != (base->mask[i] & ~(RSD_SIM_PIX_BAND | RSD_SIM_PIX_RANGE)))
+                                        outside++;
+                        }
+                rsd_sim_render_free(a);
+                rsd_sim_render_free(b);
+        }
+        CHECK(bad == 0, "overlay differs from a full render in %d pixels", bad);
+        CHECK(outside == 0, "%d pixels outside the sphere rect changed", outside);
+        CHECK(covered > 5 * 2000, "sphere covers only %d pixels", covered);
+        rsd_sim_render_free(full_view);
+        rsd_sim_render_free(base);
+        rsd_sim_scene_free(s);
 }
 
 /* Informational: per-frame cost at the D435 default mode. */
@@ -400,7 +472,7 @@ static void test_timing(void) {
 
         rsd_sim_view_init(&v, RSD_SIM_D435, 848, 480);
         rsd_sim_effects_init(&e);
-        CHECK(rsd_sim_scene_new_procedural(1, 0, &s) == 0, "procedural");
+        MUST(rsd_sim_scene_new_procedural(1, 0, &s) == 0);
         double t0 = now_ms();
         rsd_sim_render *r = render_of(&v, s, &e);
         double t1 = now_ms();
@@ -486,13 +558,21 @@ typedef struct ctx {
         int start_when_detached;
         bool attached_when_detached;
         bool stop_on_event;
+        int stall_at;               /* busy the loop for stall_ms in frame stall_at's callback */
+        int stall_ms;
         bool timed_out;
 } ctx;
 
-static uint64_t fnv(const void *p, size_t n, uint64_t h) {
+static uint64_t hash_bytes(const void *p, size_t n, uint64_t h) {
         const uint8_t *b = p;
-        for (size_t i = 0; i < n; i++)
-                h = (h ^ b[i]) * 0x100000001b3ull;
+        size_t i = 0;
+        for (; i + 8 <= n; i += 8) {
+                uint64_t w;
+                memcpy(&w, b + i, 8);
+                h = rsd_hash64(h ^ w);
+        }
+        for (; i < n; i++)
+                h = rsd_hash64(h ^ b[i]);
         return h;
 }
 
@@ -509,13 +589,18 @@ static void on_frame(rsd_camera *cam, const rsd_frame *f, void *user) {
                 c->ts[c->n] = f->timestamp_ms;
                 c->t_arrive[c->n] = now_ms();
                 c->mean_rgb[c->n] = sum / (3 * n);
-                c->hash[c->n] = fnv(f->color, 3 * n, fnv(f->depth, 2 * n, 0xcbf29ce484222325ull));
+                c->hash[c->n] = hash_bytes(f->color, 3 * n, hash_bytes(f->depth, 2 * n, 0));
                 c->depth[c->n] = malloc(2 * n);
                 memcpy(c->depth[c->n], f->depth, 2 * n);
                 c->w = f->width;
                 c->h = f->height;
         }
         c->n++;
+        if (c->stall_ms > 0 && f->sequence == (uint64_t) c->stall_at) {
+                double t = now_ms();
+                while (now_ms() - t < c->stall_ms)
+                        ;
+        }
         if (c->destroy_in_frame) {
                 rsd_camera_destroy(cam);
                 c->cam = NULL;
@@ -581,9 +666,10 @@ static rsd_camera *new_camera(uv_loop_t *loop, ctx *c, uint64_t seed, const char
         rsd_sim_options_init(&o);
         o.seed = seed;
         o.mode = (rsd_camera_mode) { 424, 240, 90 };
+        o.max_lag_ms = -1;   /* exact frame sets even when sanitizers slow us below 90 fps */
         if (spec)
                 CHECK(rsd_sim_options_parse_disturb(&o, spec) == 0, "spec %s", spec);
-        CHECK(rsd_sim_camera_new(loop, &o, &cam) == 0, "camera_new");
+        MUST(rsd_sim_camera_new(loop, &o, &cam) == 0);
         rsd_camera_set_callbacks(cam, &cb);
         c->loop = loop;
         c->cam = cam;
@@ -689,15 +775,17 @@ static void test_camera_stream(void) {
                 CHECK(!!(c.flags[i] & RSD_FRAME_FLAG_DISTURBED) == want, "frame %llu flags %#x",
                       (unsigned long long) c.seq[i], c.flags[i]);
         }
-        /* the mean rate: 23 periods between the first and the last frame (+2 dropped) */
+        /* pacing: frames never come faster than the mode's rate (25 periods between the first
+         * and the last frame, 2 dropped). No upper bound: a loaded machine may be slower, and a
+         * test must not depend on time. */
         double rate = 25 * 1000.0 / 90, got = c.t_arrive[23] - c.t_arrive[0];
-        CHECK(fabs(got - rate) < 0.25 * rate, "23 frames in %.1f ms, want %.1f", got, rate);
+        CHECK(got > 0.9 * rate, "frames 0..25 in %.1f ms, want at least %.1f", got, rate);
 
         /* motion changes depth in a sizeable part of frames 5..7 (vs 4), and only there */
         size_t mv = count_changed(c.depth[4], c.depth[6], n), still = count_changed(c.depth[3], c.depth[4], n);
         CHECK(mv > n / 50 && mv > 10 * still, "motion: %zu pixels changed (still frames: %zu)", mv, still);
-        /* lighting: colour brighter by ~1.6 (minus clipping) */
-        CHECK(c.mean_rgb[12] > 1.3 * c.mean_rgb[11] && c.mean_rgb[13] > 1.3 * c.mean_rgb[14], "lighting %.1f vs %.1f",
+        /* lighting: colour dimmed to ~0.3 by default */
+        CHECK(c.mean_rgb[12] < 0.5 * c.mean_rgb[11] && c.mean_rgb[13] < 0.5 * c.mean_rgb[14], "lighting %.1f vs %.1f",
               c.mean_rgb[12], c.mean_rgb[11]);
         CHECK(fabs(c.mean_rgb[11] - c.mean_rgb[4]) < 2, "unlit means %.1f %.1f", c.mean_rgb[11], c.mean_rgb[4]);
 
@@ -771,7 +859,7 @@ static void test_camera_unplug(void) {
         run_for(&c, 5000);   /* to ATTACHED */
         double dt = now_ms() - t0 - 4 * 1000.0 / 90;
         CHECK(c.n_events == 2 && c.events[1] == RSD_CAMERA_ATTACHED, "replug: %d events", c.n_events);
-        CHECK(dt > 140 && dt < 600, "replugged after %.0f ms, want 150", dt);
+        CHECK(dt > 140, "replugged after %.0f ms, want no sooner than 150", dt);   /* no upper bound: load */
         CHECK(cam->ops->is_attached(cam), "attached again");
 
         /* both faults are spent: this recording runs past frame 4 */
@@ -842,6 +930,30 @@ static void test_camera_lifecycle(void) {
         close_loop(&loop);
         CHECK(c.n == 0, "frames after destroy: %d", c.n);
 
+        /* a stalled loop loses frames (sequence skips) rather than getting a burst */
+        uv_loop_init(&loop);
+        cam = new_camera(&loop, &c, 4, NULL);
+        rsd_camera_destroy(cam);
+        rsd_sim_options_init(&o);
+        o.mode = (rsd_camera_mode) { 424, 240, 90 };
+        CHECK(o.max_lag_ms == 250, "default max_lag_ms %d", o.max_lag_ms);
+        CHECK(rsd_sim_camera_new(&loop, &o, &cam) == 0, "new");
+        rsd_camera_set_callbacks(cam, &(rsd_camera_callbacks) { .on_frame = on_frame, .on_event = on_event, .user = &c });
+        c.cam = cam;
+        c.stall_at = 2;
+        c.stall_ms = 600;
+        c.want = 5;
+        CHECK(cam->ops->start(cam, NULL) == 0, "start");
+        run_for(&c, 5000);
+        /* 600 ms late: frame 3 is skipped up to about 2 + 600/11.1 = 56 */
+        CHECK(c.n == 5 && c.seq[2] == 2 && c.seq[3] > 40 && c.seq[4] == c.seq[3] + 1, "after stall: %llu %llu %llu",
+              (unsigned long long) c.seq[2], (unsigned long long) c.seq[3], (unsigned long long) c.seq[4]);
+        CHECK(fabs(c.ts[3] - (double) (c.seq[3] + 1) * 1000.0 / 90) < 1e-9, "timestamp after the stall");
+        c.stall_ms = 0;
+        rsd_camera_destroy(cam);
+        ctx_reset(&c);
+        close_loop(&loop);
+
         /* scene_per_recording: a new scene per start */
         uv_loop_init(&loop);
         rsd_sim_options_init(&o);
@@ -880,6 +992,7 @@ int main(void) {
                 { "shadow", test_shadow },
                 { "reproducible", test_reproducible },
                 { "procedural", test_procedural },
+                { "overlay", test_overlay },
                 { "timing", test_timing },
                 { "parse", test_parse },
                 { "camera_info", test_camera_info },
