@@ -65,7 +65,7 @@ static void connect_hint(int r, const char *path) {
                 if (-r == ECONNREFUSED)
                         fprintf(stderr, "rsdctl: The socket exists but nobody accepts connections on it (stale socket).\n");
                 fprintf(stderr,
-                        "rsdctl: Start the system service with 'systemctl start rsd.socket', or your own daemon\n"
+                        "rsdctl: Start the system service with 'systemctl start rsdd.socket', or your own daemon\n"
                         "rsdctl: with 'rsdd --socket %s'; --socket and $RSD_SOCKET choose another socket.\n",
                         path);
                 break;
@@ -579,7 +579,7 @@ static void help_main(void) {
                "\n"
                "FILES\n"
                "  " SYSTEM_SOCKET "\n"
-               "      The system service's socket (rsd.socket); members of the group 'rsd' may\n"
+               "      The system service's socket (rsdd.socket); members of the group 'rsd' may\n"
                "      connect.\n"
                "  $XDG_RUNTIME_DIR/rsd.sock\n"
                "      The socket of a user's own daemon ('rsdd --socket PATH').\n"

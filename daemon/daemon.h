@@ -24,6 +24,7 @@ typedef struct rsd_options {
         size_t max_line;
         size_t client_queue_limit;
         int max_clients;
+        uint64_t db_max_bytes;       /* 0 = no cap */
         bool verbose;
 } rsd_options;
 

@@ -39,6 +39,8 @@ static void help(void) {
                "  --db PATH                the database (default: $STATE_DIRECTORY/rsd.db, else ./rsd.db)\n"
                "  --camera sim|usb|auto    camera source (default auto: a connected D4xx, else an error;\n"
                "                           rsdd never falls back to the simulator by itself)\n"
+               "  --db-max-bytes BYTES     cap the database at BYTES; a recording that would grow it\n"
+               "                           further fails as on a full disk (default: no cap)\n"
                "  --max-line BYTES         longest request line accepted (default 16777216)\n"
                "  --client-queue-limit BYTES\n"
                "                           output queued per client before a client that does not read\n"
@@ -70,7 +72,7 @@ static void help(void) {
 }
 
 enum {
-        ARG_SOCKET = 0x100, ARG_DB, ARG_CAMERA, ARG_MAX_LINE, ARG_QUEUE_LIMIT, ARG_MAX_CLIENTS,
+        ARG_SOCKET = 0x100, ARG_DB, ARG_DB_MAX, ARG_CAMERA, ARG_MAX_LINE, ARG_QUEUE_LIMIT, ARG_MAX_CLIENTS,
         ARG_LIST_METHODS, ARG_VERSION, ARG_SIM_MODEL, ARG_SIM_SEED, ARG_SIM_WIDTH, ARG_SIM_HEIGHT,
         ARG_SIM_FPS, ARG_SIM_SCENE_PER_REC, ARG_SIM_DISTURB, ARG_SIM_REPLUG,
 };
@@ -93,6 +95,7 @@ static int parse_args(int argc, char **argv, rsd_options *o) {
         static const struct option opts[] = {
                 {"socket", required_argument, NULL, ARG_SOCKET},
                 {"db", required_argument, NULL, ARG_DB},
+                {"db-max-bytes", required_argument, NULL, ARG_DB_MAX},
                 {"camera", required_argument, NULL, ARG_CAMERA},
                 {"max-line", required_argument, NULL, ARG_MAX_LINE},
                 {"client-queue-limit", required_argument, NULL, ARG_QUEUE_LIMIT},
@@ -125,6 +128,10 @@ static int parse_args(int argc, char **argv, rsd_options *o) {
                                 fprintf(stderr, "rsdd: --camera must be sim, usb or auto, not \"%s\"\n", optarg);
                                 return -EINVAL;
                         }
+                        break;
+                case ARG_DB_MAX:
+                        if (parse_size(optarg, "--db-max-bytes", 65536, 1ull << 50, &v) < 0) return -EINVAL;
+                        o->db_max_bytes = v;
                         break;
                 case ARG_MAX_LINE:
                         if (parse_size(optarg, "--max-line", 1024, 1ull << 31, &v) < 0) return -EINVAL;
@@ -399,6 +406,8 @@ int main(int argc, char **argv) {
                 goto out;
         }
         log_info("database %s (schema version %d)", d->db_path, rsd_store_schema_version(d->store));
+        if (d->opt.db_max_bytes && (k = rsd_store_set_max_bytes(d->store, d->opt.db_max_bytes)) < 0)
+                log_warning_errno(k, "cannot cap the database size: %m, ignoring");
         k = rsd_store_recover(d->store);
         if (k > 0)
                 log_warning("%d scene(s) were interrupted by an earlier stop and are now marked failed", k);

@@ -353,11 +353,98 @@ int rsd_proxy_finish(float *depth_m, int width, int height, const rsd_consolidat
 
 /* ---- Step 8 ------------------------------------------------------------------------------ */
 
+/* Pass 1 of the noise: residual = min(raw·scale, mx) − gt where raw != 0 and gt > 0,
+ * dropout = raw == 0, and the sums over the valid pixels. ret_residual and ret_dropout may
+ * be NULL (statistics only); invalid pixels get an unspecified residual. */
+static void noise_pass1(const uint16_t *raw, const float *gt, size_t npx, float scale, float mx,
+                        float *ret_residual, uint8_t *ret_dropout, rsd_noise_stats *st, double *ret_sum,
+                        double *ret_sum2) {
+        double sum = 0, sum2 = 0;
+        int64_t nv = 0, nd = 0;
+        size_t i = 0;
+
+#ifdef __SSE2__
+        const __m128i z = _mm_setzero_si128();
+        const __m128 vs = _mm_set1_ps(scale), vmx = _mm_set1_ps(mx), zf = _mm_setzero_ps();
+        /* Blocks of 4096 px: float lane sums stay precise, totals go to double. */
+        while (i + 16 <= npx) {
+                size_t stop = RSD_MIN(npx, i + 4096) & ~(size_t)15;
+                if (stop <= i)
+                        break;
+                __m128 s1 = zf, s2 = zf;
+                __m128i cv = z, cd = z;
+                for (; i < stop; i += 16) {
+                        __m128i v16a = _mm_loadu_si128((const __m128i *)(raw + i));
+                        __m128i v16b = _mm_loadu_si128((const __m128i *)(raw + i + 8));
+                        __m128i dra = _mm_cmpeq_epi16(v16a, z), drb = _mm_cmpeq_epi16(v16b, z);
+                        if (ret_dropout)
+                                _mm_storeu_si128((__m128i *)(ret_dropout + i),
+                                                 _mm_and_si128(_mm_packs_epi16(dra, drb), _mm_set1_epi8(1)));
+                        __m128i v32[4] = { _mm_unpacklo_epi16(v16a, z), _mm_unpackhi_epi16(v16a, z),
+                                           _mm_unpacklo_epi16(v16b, z), _mm_unpackhi_epi16(v16b, z) };
+                        for (int k = 0; k < 4; k++) {
+                                __m128 g = _mm_loadu_ps(gt + i + 4 * k);
+                                __m128 d = _mm_min_ps(_mm_mul_ps(_mm_cvtepi32_ps(v32[k]), vs), vmx);
+                                __m128 res = _mm_sub_ps(d, g);
+                                __m128i drop = _mm_cmpeq_epi32(v32[k], z);
+                                __m128 ok = _mm_andnot_ps(_mm_castsi128_ps(drop), _mm_cmpgt_ps(g, zf));
+                                if (ret_residual)
+                                        _mm_storeu_ps(ret_residual + i + 4 * k, res);
+                                res = _mm_and_ps(res, ok);
+                                s1 = _mm_add_ps(s1, res);
+                                s2 = _mm_add_ps(s2, _mm_mul_ps(res, res));
+                                cv = _mm_sub_epi32(cv, _mm_castps_si128(ok));
+                                cd = _mm_sub_epi32(cd, drop);
+                        }
+                }
+                float f1[4], f2[4];
+                int32_t c1[4], c2[4];
+                _mm_storeu_ps(f1, s1);
+                _mm_storeu_ps(f2, s2);
+                _mm_storeu_si128((__m128i *)c1, cv);
+                _mm_storeu_si128((__m128i *)c2, cd);
+                for (int k = 0; k < 4; k++) {
+                        sum += f1[k];
+                        sum2 += f2[k];
+                        nv += c1[k];
+                        nd += c2[k];
+                }
+        }
+#endif
+        for (; i < npx; i++) {
+                uint16_t v = raw[i];
+                float g = gt[i], d = v * scale;
+                float res = (d > mx ? mx : d) - g;
+                bool drop = v == 0, ok = !drop && g > 0;
+                if (ret_dropout)
+                        ret_dropout[i] = drop;
+                if (ret_residual)
+                        ret_residual[i] = res;
+                nd += drop;
+                nv += ok;
+                if (ok) {
+                        sum += res;
+                        sum2 += (double)res * res;
+                }
+        }
+        st->n_valid = nv;
+        st->n_dropout = nd;
+        *ret_sum = sum;
+        *ret_sum2 = sum2;
+}
+
+static void noise_finish_stats(rsd_noise_stats *st, double sum, double sum2) {
+        if (st->n_valid > 0) {
+                st->mean_m = sum / st->n_valid;
+                st->rms_m = sqrt(sum2 / st->n_valid);
+        }
+}
+
 int rsd_noise_compute(const uint16_t *raw, const float *proxy_gt, int width, int height,
                       double depth_scale, const rsd_consolidate_params *p, float *ret_residual,
                       uint8_t *ret_dropout, float *ret_scaled, rsd_noise_stats *ret_stats) {
         rsd_noise_stats st = {};
-        double sum = 0, sum2 = 0;
+        double sum, sum2;
         int r;
 
         if (!raw || !proxy_gt || !p || !ret_residual || !ret_dropout || !(depth_scale > 0))
@@ -366,36 +453,12 @@ int rsd_noise_compute(const uint16_t *raw, const float *proxy_gt, int width, int
         if (r < 0)
                 return r;
         const size_t npx = (size_t)width * height;
-        const float mx = (float)p->max_depth_m, scale = (float)depth_scale;
 
         /* Raw depth is clipped to max_depth as the thesis clips depth and residual frames to
-         * 10 m; the residual is only defined where raw and GT both have a value. Row sums in
-         * float, totals in double. */
-        for (size_t r0 = 0; r0 < npx; r0 += width) {
-                float rs = 0, rs2 = 0;
-                int64_t nv = 0, nd = 0;
-                for (size_t i = r0; i < r0 + width; i++) {
-                        uint16_t v = raw[i];
-                        float g = proxy_gt[i], d = v * scale;
-                        float res = (d > mx ? mx : d) - g;
-                        bool drop = v == 0, ok = !drop && g > 0;
-                        ret_dropout[i] = drop;
-                        ret_residual[i] = res;
-                        nd += drop;
-                        nv += ok;
-                        res = ok ? res : 0.0f;
-                        rs += res;
-                        rs2 += res * res;
-                }
-                sum += rs;
-                sum2 += rs2;
-                st.n_valid += nv;
-                st.n_dropout += nd;
-        }
-        if (st.n_valid > 0) {
-                st.mean_m = sum / st.n_valid;
-                st.rms_m = sqrt(sum2 / st.n_valid);
-        }
+         * 10 m; the residual is only defined where raw and GT both have a value. */
+        noise_pass1(raw, proxy_gt, npx, (float)depth_scale, (float)p->max_depth_m, ret_residual, ret_dropout, &st,
+                    &sum, &sum2);
+        noise_finish_stats(&st, sum, sum2);
         /* Dropout is represented by the mask alone: fill its residual with the frame's mean so
          * that the two kinds of noise are not confounded (§4.1.3). */
         const float mean = (float)st.mean_m;
@@ -424,18 +487,15 @@ typedef struct noise_job {
 static void *noise_worker(void *userdata) {
         noise_job *j = userdata;
         size_t npx = (size_t)j->in->width * j->in->height;
-        float *res = malloc(npx * sizeof(*res));
-        uint8_t *drop = malloc(npx);
 
-        if (!res || !drop)
-                j->r = -ENOMEM;
-        for (int k = j->first; k < j->last && j->r == 0; k++) {
+        for (int k = j->first; k < j->last; k++) {
                 int f = j->frames[k];
-                j->r = rsd_noise_compute(j->in->depth[f], j->gt, j->in->width, j->in->height, j->in->depth_scale,
-                                         j->p, res, drop, NULL, &j->scores[f].noise);
+                rsd_noise_stats *st = &j->scores[f].noise;
+                double sum, sum2;
+                noise_pass1(j->in->depth[f], j->gt, npx, (float)j->in->depth_scale, (float)j->p->max_depth_m, NULL,
+                            NULL, st, &sum, &sum2);
+                noise_finish_stats(st, sum, sum2);
         }
-        free(res);
-        free(drop);
         return NULL;
 }
 

@@ -11,7 +11,7 @@
 
 /* Encodes in flight at once. A frame arriving while all are busy is dropped and counted:
  * a camera does not wait either. */
-#define MAX_IN_FLIGHT 6
+#define MAX_IN_FLIGHT 8
 /* The live motion preview compares against the per-pixel median of the first frames. */
 #define PREVIEW_REF_FRAMES 3
 /* The thesis code's rule (see consolidation): a pixel moved if its mean absolute RGB

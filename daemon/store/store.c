@@ -11,6 +11,8 @@
 struct rsd_store {
         sqlite3 *db;
         char *path;
+        /* The message of the last failure, saved before a ROLLBACK can replace SQLite's. */
+        char errbuf[256];
 };
 
 int rsd_store_errno(int rc) {
@@ -29,7 +31,19 @@ int rsd_store_errno(int rc) {
 }
 
 const char *rsd_store_path(rsd_store *s) { return s->path; }
-const char *rsd_store_errmsg(rsd_store *s) { return sqlite3_errmsg(s->db); }
+const char *rsd_store_errmsg(rsd_store *s) {
+        return s->errbuf[0] ? s->errbuf : sqlite3_errmsg(s->db);
+}
+
+/* Saves the error, ends a transaction SQLite left open (SQLITE_FULL may already have rolled
+ * it back), and maps rc to a negative errno. */
+static int fail_rollback(rsd_store *s, int rc) {
+        snprintf(s->errbuf, sizeof(s->errbuf), "%s", sqlite3_errmsg(s->db));
+        if (!sqlite3_get_autocommit(s->db))
+                sqlite3_exec(s->db, "ROLLBACK", NULL, NULL, NULL);
+        int r = rsd_store_errno(rc);
+        return r < 0 ? r : -EIO;
+}
 
 static void now_iso(char *buf, size_t n) {
         rsd_format_iso8601(rsd_wall_time(), buf, n);
@@ -48,6 +62,20 @@ int rsd_store_schema_version(rsd_store *s) {
                 v = sqlite3_column_int(st, 0);
         sqlite3_finalize(st);
         return v;
+}
+
+int rsd_store_set_max_bytes(rsd_store *s, uint64_t max_bytes) {
+        s->errbuf[0] = 0;
+        sqlite3_stmt *st;
+        int rc = sqlite3_prepare_v2(s->db, "PRAGMA page_size", -1, &st, NULL);
+        if (rc != SQLITE_OK)
+                return rsd_store_errno(rc);
+        int64_t page = sqlite3_step(st) == SQLITE_ROW ? sqlite3_column_int64(st, 0) : 4096;
+        sqlite3_finalize(st);
+        char sql[80];
+        snprintf(sql, sizeof(sql), "PRAGMA max_page_count = %llu",
+                 (unsigned long long)(max_bytes / (uint64_t)(page > 0 ? page : 4096)));
+        return exec(s, sql);
 }
 
 __attribute__((format(printf, 3, 4)))
@@ -149,6 +177,7 @@ void rsd_store_close(rsd_store *s) {
 }
 
 int rsd_store_recover(rsd_store *s) {
+        s->errbuf[0] = 0;
         char now[32];
         now_iso(now, sizeof(now));
         sqlite3_stmt *st;
@@ -174,6 +203,7 @@ static int step_done(sqlite3_stmt *st) {
 
 int rsd_store_camera_upsert(rsd_store *s, const rsd_camera_info *info, const rsd_intrinsics *intr,
                             int n_intr, int64_t *ret_id) {
+        s->errbuf[0] = 0;
         char now[32];
         now_iso(now, sizeof(now));
         int r = exec(s, "BEGIN IMMEDIATE");
@@ -228,13 +258,12 @@ int rsd_store_camera_upsert(rsd_store *s, const rsd_camera_info *info, const rsd
         *ret_id = id;
         return 0;
 fail:
-        r = rsd_store_errno(rc);
         sqlite3_finalize(st);
-        sqlite3_exec(s->db, "ROLLBACK", NULL, NULL, NULL);
-        return r < 0 ? r : -EIO;
+        return fail_rollback(s, rc);
 }
 
 int rsd_store_scene_create(rsd_store *s, const rsd_scene_new *n, int64_t *ret_id) {
+        s->errbuf[0] = 0;
         char now[32];
         now_iso(now, sizeof(now));
         sqlite3_stmt *st;
@@ -270,6 +299,7 @@ int rsd_store_scene_create(rsd_store *s, const rsd_scene_new *n, int64_t *ret_id
 }
 
 int rsd_store_frame_add(rsd_store *s, int64_t scene_id, const rsd_stored_frame *f, bool flagged) {
+        s->errbuf[0] = 0;
         int r = exec(s, "BEGIN IMMEDIATE");
         if (r < 0)
                 return r;
@@ -316,14 +346,13 @@ int rsd_store_frame_add(rsd_store *s, int64_t scene_id, const rsd_stored_frame *
                 goto fail;
         return 0;
 fail:
-        r = rsd_store_errno(rc);
         sqlite3_finalize(st);
-        sqlite3_exec(s->db, "ROLLBACK", NULL, NULL, NULL);
-        return r < 0 ? r : -EIO;
+        return fail_rollback(s, rc);
 }
 
 int rsd_store_scene_finish(rsd_store *s, int64_t scene_id, const char *state, const char *reason,
                            int frames_dropped) {
+        s->errbuf[0] = 0;
         char now[32];
         now_iso(now, sizeof(now));
         sqlite3_stmt *st;
@@ -344,6 +373,7 @@ int rsd_store_scene_finish(rsd_store *s, int64_t scene_id, const char *state, co
 }
 
 int rsd_store_scene_delete(rsd_store *s, int64_t scene_id) {
+        s->errbuf[0] = 0;
         sqlite3_stmt *st;
         int rc = sqlite3_prepare_v2(s->db, "DELETE FROM scenes WHERE id = ?1", -1, &st, NULL);
         if (rc != SQLITE_OK)
@@ -356,6 +386,7 @@ int rsd_store_scene_delete(rsd_store *s, int64_t scene_id) {
 }
 
 int rsd_store_scene_state(rsd_store *s, int64_t scene_id, char *buf, size_t n) {
+        s->errbuf[0] = 0;
         sqlite3_stmt *st;
         int rc = sqlite3_prepare_v2(s->db, "SELECT state FROM scenes WHERE id = ?1", -1, &st, NULL);
         if (rc != SQLITE_OK)
@@ -429,6 +460,7 @@ static cJSON *scene_row_json(rsd_store *s, sqlite3_stmt *st, bool detail) {
 }
 
 int rsd_store_scene_json(rsd_store *s, int64_t scene_id, bool detail, cJSON **ret) {
+        s->errbuf[0] = 0;
         sqlite3_stmt *st;
         int rc = sqlite3_prepare_v2(s->db, "SELECT " SCENE_COLUMNS " FROM scenes s JOIN cameras c "
                                     "ON c.id = s.camera_id WHERE s.id = ?1", -1, &st, NULL);
@@ -449,6 +481,7 @@ int rsd_store_scene_json(rsd_store *s, int64_t scene_id, bool detail, cJSON **re
 
 int rsd_store_scene_list_json(rsd_store *s, const char *label, const char *state, int limit,
                               int offset, cJSON **ret) {
+        s->errbuf[0] = 0;
         static const char where[] = " FROM scenes s JOIN cameras c ON c.id = s.camera_id "
                                     "WHERE (?1 IS NULL OR s.label = ?1) AND (?2 IS NULL OR s.state = ?2)";
         sqlite3_stmt *st = NULL;
@@ -499,6 +532,7 @@ out:
 }
 
 int rsd_store_scene_counts_json(rsd_store *s, cJSON **ret) {
+        s->errbuf[0] = 0;
         sqlite3_stmt *st;
         int rc = sqlite3_prepare_v2(s->db, "SELECT count(*), "
                 "coalesce(sum(state = 'recording'), 0), coalesce(sum(state = 'complete'), 0), "
@@ -540,6 +574,7 @@ static int dup_blob(sqlite3_stmt *st, int col, void **ret, size_t *ret_len) {
 }
 
 int rsd_store_frame_get(rsd_store *s, int64_t scene_id, int index, rsd_frame_blobs *ret) {
+        s->errbuf[0] = 0;
         memset(ret, 0, sizeof(*ret));
         sqlite3_stmt *st;
         int rc = sqlite3_prepare_v2(s->db, "SELECT idx, timestamp_ms, flags, depth_png, color_png "

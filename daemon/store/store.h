@@ -22,6 +22,9 @@ void rsd_store_close(rsd_store *s);   /* NULL-safe */
 const char *rsd_store_path(rsd_store *s);
 const char *rsd_store_errmsg(rsd_store *s);   /* the last SQLite error, for messages */
 int rsd_store_schema_version(rsd_store *s);
+/* Caps the database file at about max_bytes (PRAGMA max_page_count): writes beyond fail
+ * as a full disk would, with SQLITE_FULL, so a quota behaves like the real thing. */
+int rsd_store_set_max_bytes(rsd_store *s, uint64_t max_bytes);
 
 /* Marks scenes left in 'recording' (rsdd died) as failed. Returns how many, or < 0. */
 int rsd_store_recover(rsd_store *s);

@@ -257,13 +257,14 @@ class Daemon:
     """One rsdd in its own temporary directory: socket, database, notify socket, log."""
 
     def __init__(self, extra_args=(), model="D435", seed=1, width=W, height=H, fps=FPS,
-                 socket_activation=False, verbose=True, workdir=None):
+                 socket_activation=False, verbose=True, workdir=None, env=None):
         self.dir = workdir or tempfile.mkdtemp(prefix="rsdit-", dir=_tmpbase())
         self.sock = os.path.join(self.dir, "rsd.sock")
         self.db = os.path.join(self.dir, "rsd.db")
         self.notify_path = os.path.join(self.dir, "notify.sock")
         self.log_path = os.path.join(self.dir, "rsdd.log")
         self.extra_args = list(extra_args)
+        self.extra_env = dict(env or {})
         self.model, self.seed = model, seed
         self.width, self.height, self.fps = width, height, fps
         self.socket_activation = socket_activation
@@ -314,6 +315,7 @@ class Daemon:
         env["NOTIFY_SOCKET"] = self.notify_path
         for k in ("LISTEN_FDS", "LISTEN_PID", "LISTEN_FDNAMES", "WATCHDOG_USEC", "WATCHDOG_PID"):
             env.pop(k, None)
+        env.update(self.extra_env)
         if not self.socket_activation and remove_stale_socket:
             try:
                 os.unlink(self.sock)   # a stale socket file left by a killed daemon

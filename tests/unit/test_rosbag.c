@@ -597,6 +597,7 @@ typedef struct scene_opts {
         int n_depth_frames;
         bool change_size;
         bool unindexed;
+        bool aligned;                /* color recorded already registered to depth */
 } scene_opts;
 
 static uint8_t depth_byte(size_t i) { return (uint8_t)(i * 7 + 3); }
@@ -639,8 +640,15 @@ static bb *make_scene(synth *s, const scene_opts *o) {
         m.n = 0;
         if (o->color_enc) {
                 uint32_t ctf = synth_conn(s, "/device_0/sensor_1/Color_0/tf/0", "geometry_msgs/Transform");
-                msg_transform(&m, t1, q1);
+                msg_transform(&m, o->aligned ? t0 : t1, q1);
                 synth_msg(s, ctf, 1, m.p, m.n);
+                m.n = 0;
+                uint32_t ccam = synth_conn(s, "/device_0/sensor_1/Color_0/info/camera_info", "sensor_msgs/CameraInfo");
+                if (o->aligned)
+                        msg_camera_info(&m, dw, dh, 300, 301, 2.0, 1.5);
+                else
+                        msg_camera_info(&m, o->color_w ? o->color_w : 4, o->color_h ? o->color_h : 2, 600, 600, 2, 1);
+                synth_msg(s, ccam, 1, m.p, m.n);
                 m.n = 0;
         }
         synth_flush(s, comp);
@@ -664,7 +672,8 @@ static bb *make_scene(synth *s, const scene_opts *o) {
                 uint32_t cw = o->color_w ? o->color_w : 4, ch = o->color_h ? o->color_h : 2;
                 uint32_t cimg = synth_conn(s, "/device_0/sensor_1/Color_0/image/data", "sensor_msgs/Image");
                 unsigned bpp = !strcmp(o->color_enc, "yuyv") || !strcmp(o->color_enc, "yuv422") ? 2
-                               : !strcmp(o->color_enc, "mono8") ? 1 : 3;
+                               : !strcmp(o->color_enc, "mono8") ? 1
+                               : !strcmp(o->color_enc, "rgba8") || !strcmp(o->color_enc, "bgra8") ? 4 : 3;
                 size_t n = (size_t)cw * ch * bpp;
                 uint8_t *px = malloc(n);
                 for (size_t i = 0; i < n; i++)
@@ -760,6 +769,15 @@ static void test_synthetic_ok(void) {
                       "yuyv white/black: %u %u %u %u %u %u", c[0], c[1], c[2], c[3], c[4], c[5]);
                 rsd_rs_recording_free(rec);
         }
+        o = (scene_opts) { .depth_enc = "mono16", .color_enc = "rgba8", .color_w = 4, .color_h = 3, .aligned = true };
+        r = read_scene(&o, &rec, err, sizeof(err));
+        CHECK(r == 0 && rec->color_aligned_to_depth && rec->color.intrinsics.fx == 300, "aligned color: %d %s", r,
+              r < 0 ? err : "");
+        if (r == 0) {
+                const uint8_t *c = rec->color.frames[0].data;
+                CHECK(c[3] == 44 && c[4] == 55 && c[5] == 66, "rgba8 drops alpha: %u %u %u", c[3], c[4], c[5]);
+        }
+        rsd_rs_recording_free(rec);
         o = (scene_opts) { .depth_enc = "mono16", .color_enc = "mono8" };
         r = read_scene(&o, &rec, err, sizeof(err));
         CHECK(r == 0 && ((uint8_t *)rec->color.frames[0].data)[3] == 11 && ((uint8_t *)rec->color.frames[0].data)[5] == 11,
