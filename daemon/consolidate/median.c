@@ -39,6 +39,8 @@
 
 /* Elements per tile: 8 vectors of 8 lanes. */
 #define TILE 64
+/* Software prefetch distance, in tiles: halved the copy phase at 848×480×200. */
+#define PREFETCH_TILES 2
 #define HIST_BINS 4096
 #define SMALL_SORT 12
 
@@ -229,6 +231,8 @@ static void *median_worker(void *userdata) {
                         if (j->bytes) {
                                 const uint8_t *src = (const uint8_t *)j->frames[f] + e0;
                                 uint8_t tmp[TILE];
+                                if (e0 + (PREFETCH_TILES + 1) * TILE <= j->end)
+                                        _mm_prefetch((const char *)(src + PREFETCH_TILES * TILE), _MM_HINT_T0);
                                 if (m < TILE) {
                                         memset(tmp, 0, sizeof(tmp));
                                         memcpy(tmp, src, m);
@@ -243,6 +247,12 @@ static void *median_worker(void *userdata) {
                                 }
                         } else {
                                 const uint16_t *src = (const uint16_t *)j->frames[f] + e0;
+                                /* 200 streams are more than the hardware prefetcher follows:
+                                 * ask for this frame's lines PREFETCH_TILES tiles ahead. */
+                                if (e0 + (PREFETCH_TILES + 1) * TILE <= j->end) {
+                                        _mm_prefetch((const char *)(src + PREFETCH_TILES * TILE), _MM_HINT_T0);
+                                        _mm_prefetch((const char *)(src + PREFETCH_TILES * TILE + 32), _MM_HINT_T0);
+                                }
                                 if (m < TILE) {
                                         memset(pad, 0, sizeof(pad));
                                         memcpy(pad, src, (size_t)m * sizeof(*src));
@@ -306,6 +316,107 @@ static void *median_worker(void *userdata) {
                                         s = j->bytes ? (uint32_t)va[k] + vb[k] : (uint32_t)va[k] + vb[k] + 2;
                                 store_result(j, e0 + g * 8 + k, vc[k], s);
                         }
+                }
+        }
+        free(tile);
+        return NULL;
+}
+
+/* The colour median with n <= 255 frames: the same search on 16 byte lanes per vector,
+ * counts in bytes. Unsigned order by xor 0x80 and a signed compare; the raw bytes give
+ * min, max and the midpoints (SSE2 has unsigned byte min/max and average, no byte shift). */
+#define G8 (TILE / 16)
+
+static inline __m128i count_gt_u8(const __m128i *t, int n, __m128i xb) {
+        __m128i a0 = _mm_setzero_si128(), a1 = a0, a2 = a0, a3 = a0;
+        int f = 0;
+        for (; f + 4 <= n; f += 4) {
+                a0 = _mm_sub_epi8(a0, _mm_cmpgt_epi8(_mm_load_si128(t + (size_t)f * G8), xb));
+                a1 = _mm_sub_epi8(a1, _mm_cmpgt_epi8(_mm_load_si128(t + (size_t)(f + 1) * G8), xb));
+                a2 = _mm_sub_epi8(a2, _mm_cmpgt_epi8(_mm_load_si128(t + (size_t)(f + 2) * G8), xb));
+                a3 = _mm_sub_epi8(a3, _mm_cmpgt_epi8(_mm_load_si128(t + (size_t)(f + 3) * G8), xb));
+        }
+        for (; f < n; f++)
+                a0 = _mm_sub_epi8(a0, _mm_cmpgt_epi8(_mm_load_si128(t + (size_t)f * G8), xb));
+        return _mm_add_epi8(_mm_add_epi8(a0, a1), _mm_add_epi8(a2, a3));
+}
+
+static void *median_worker_u8(void *userdata) {
+        median_job *j = userdata;
+        const int n = j->n;
+        const __m128i b8 = _mm_set1_epi8((char)0x80), ones = _mm_set1_epi8((char)0xff);
+        const __m128i low7 = _mm_set1_epi8(0x7f), one8 = _mm_set1_epi8(1);
+        __m128i *tile = NULL;
+
+        if (j->begin >= j->end)
+                return NULL;
+        tile = aligned_alloc(64, (size_t)n * G8 * sizeof(__m128i));
+        if (!tile) {
+                j->r = -ENOMEM;
+                return NULL;
+        }
+        /* Ranks: k1 = (n − 1)/2, k2 = n/2; count(> t) < n − k  ⇔  count(<= t) > k. */
+        const __m128i thr1 = _mm_xor_si128(_mm_set1_epi8((char)(n - (n - 1) / 2)), b8);
+        const __m128i thr2 = _mm_xor_si128(_mm_set1_epi8((char)(n - n / 2)), b8);
+
+        for (size_t e0 = j->begin; e0 < j->end; e0 += TILE) {
+                int m = (int)(j->end - e0 < TILE ? j->end - e0 : TILE);
+                __m128i lo[G8], hi[G8];
+
+                for (int g = 0; g < G8; g++) {
+                        lo[g] = ones;
+                        hi[g] = _mm_setzero_si128();
+                }
+                for (int f = 0; f < n; f++) {
+                        const uint8_t *src = (const uint8_t *)j->frames[f] + e0;
+                        uint8_t tmp[TILE];
+                        if (e0 + (PREFETCH_TILES + 1) * TILE <= j->end)
+                                _mm_prefetch((const char *)(src + PREFETCH_TILES * TILE), _MM_HINT_T0);
+                        if (m < TILE) {
+                                memset(tmp, 0, sizeof(tmp));
+                                memcpy(tmp, src, m);
+                                src = tmp;
+                        }
+                        for (int g = 0; g < G8; g++) {
+                                __m128i v = _mm_loadu_si128((const __m128i *)(src + 16 * g));
+                                _mm_store_si128(tile + (size_t)f * G8 + g, _mm_xor_si128(v, b8));
+                                lo[g] = _mm_min_epu8(lo[g], v);
+                                hi[g] = _mm_max_epu8(hi[g], v);
+                        }
+                }
+                for (int g = 0; g < G8 && g * 16 < m; g++) {
+                        const __m128i *col = tile + g;
+                        __m128i l = lo[g], h = hi[g];
+                        uint8_t range[16];
+                        unsigned widest = 0;
+
+                        _mm_storeu_si128((__m128i *)range, _mm_sub_epi8(h, l));
+                        for (int k = 0; k < 16; k++)
+                                widest = range[k] > widest ? range[k] : widest;
+                        int steps = widest ? 32 - __builtin_clz(widest) : 0;
+                        for (int it = 0; it < steps; it++) {
+                                /* floor((l + h)/2) without overflow or a byte shift */
+                                __m128i mid = _mm_add_epi8(_mm_and_si128(l, h),
+                                                           _mm_and_si128(_mm_srli_epi16(_mm_xor_si128(l, h), 1), low7));
+                                __m128i gt = count_gt_u8(col, n, _mm_xor_si128(mid, b8));
+                                __m128i le = _mm_cmpgt_epi8(thr1, _mm_xor_si128(gt, b8));
+                                h = select_si128(le, mid, h);
+                                l = select_si128(le, l, _mm_add_epi8(mid, one8));
+                        }
+                        __m128i a = l, ab = _mm_xor_si128(a, b8), gt_count = _mm_setzero_si128(), next = ones;
+                        for (int f = 0; f < n; f++) {
+                                __m128i x = _mm_load_si128(col + (size_t)f * G8);
+                                __m128i gt = _mm_cmpgt_epi8(x, ab);
+                                gt_count = _mm_sub_epi8(gt_count, gt);
+                                next = _mm_min_epu8(next, select_si128(gt, _mm_xor_si128(x, b8), ones));
+                        }
+                        __m128i b = select_si128(_mm_cmpgt_epi8(thr2, _mm_xor_si128(gt_count, b8)), a, next);
+
+                        uint8_t va[16], vb[16];
+                        _mm_storeu_si128((__m128i *)va, a);
+                        _mm_storeu_si128((__m128i *)vb, b);
+                        for (int k = 0; k < 16 && g * 16 + k < m; k++)
+                                store_result(j, e0 + g * 16 + k, n, (uint32_t)va[k] + vb[k]);
                 }
         }
         free(tile);
@@ -378,7 +489,7 @@ finish:
 
 /* Splits [0, total) into one contiguous range per thread (whole rows when the caller's
  * elements are rows of pixels) and runs the workers. */
-static int median_run(median_job *proto, size_t total, int threads) {
+static int median_run(void *(*worker)(void *), median_job *proto, size_t total, int threads) {
         int nt = rsd__threads_resolve(threads);
         median_job *jobs;
         size_t per;
@@ -400,7 +511,7 @@ static int median_run(median_job *proto, size_t total, int threads) {
                 jobs[i].end = RSD_MIN((size_t)(i + 1) * per, total);
                 jobs[i].r = 0;
         }
-        rsd__parallel_run(median_worker, jobs, sizeof(*jobs), nt);
+        rsd__parallel_run(worker, jobs, sizeof(*jobs), nt);
         for (int i = 0; i < nt; i++)
                 if (jobs[i].r < 0)
                         r = jobs[i].r;
@@ -435,7 +546,7 @@ int rsd_depth_median(const uint16_t *const *frames, int n, int width, int height
                 .out_median = ret_median,
                 .out_count = ret_count,
         };
-        return median_run(&proto, npx, threads);
+        return median_run(median_worker, &proto, npx, threads);
 }
 
 int rsd_color_median(const uint8_t *const *frames, int n, int width, int height, int threads,
@@ -459,5 +570,9 @@ int rsd_color_median(const uint8_t *const *frames, int n, int width, int height,
                 .out_u8 = ret_median,
                 .out_sum2 = ret_median2,
         };
-        return median_run(&proto, (size_t)width * height * 3, threads);
+#if MEDIAN_SIMD
+        if (n <= 255)
+                return median_run(median_worker_u8, &proto, (size_t)width * height * 3, threads);
+#endif
+        return median_run(median_worker, &proto, (size_t)width * height * 3, threads);
 }

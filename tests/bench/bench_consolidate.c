@@ -9,6 +9,7 @@
 #include <errno.h>
 #include <getopt.h>
 #include <math.h>
+#include <pthread.h>
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
@@ -191,6 +192,43 @@ static int write_file(const char *dir, const char *name, const void *data, size_
         return 0;
 }
 
+/* How many cores this process actually gets (the machine may be shared): the same spin
+ * work on 1 and on 2 threads. */
+static void *spin(void *userdata) {
+        volatile uint64_t x = 1;
+        for (long i = 0; i < 50000000L; i++)
+                x = x * 6364136223846793005ULL + 1;
+        (void)userdata;
+        return NULL;
+}
+
+static double cores_available(void) {
+        pthread_t t[2];
+        double t0 = now_s();
+        spin(NULL);
+        double one = now_s() - t0;
+        t0 = now_s();
+        for (int i = 0; i < 2; i++)
+                if (pthread_create(&t[i], NULL, spin, NULL) != 0)
+                        return 1;
+        for (int i = 0; i < 2; i++)
+                pthread_join(t[i], NULL);
+        return 2 * one / (now_s() - t0);
+}
+
+static void print_load(void) {
+        char buf[128] = "?";
+        FILE *f = fopen("/proc/loadavg", "re");
+        if (f) {
+                if (!fgets(buf, sizeof(buf), f))
+                        strcpy(buf, "?");
+                fclose(f);
+        }
+        buf[strcspn(buf, "\n")] = 0;
+        printf("machine: %ld CPUs, load average %s, about %.1f cores free for 2 threads\n",
+               sysconf(_SC_NPROCESSORS_ONLN), buf, cores_available());
+}
+
 static int cmp_double(const void *a, const void *b) {
         double x = *(const double *)a, y = *(const double *)b;
         return x < y ? -1 : x > y;
@@ -245,6 +283,7 @@ int main(int argc, char **argv) {
         const double depth_bytes = (double)b.n * npx * 2, color_bytes = (double)b.n * npx * 3;
 
         printf("== %dx%d, %d frames, %d threads\n", b.w, b.h, b.n, b.threads);
+        print_load();
         double t0 = now_s();
         r = generate(&b);
         if (r < 0) {

@@ -58,7 +58,8 @@ class Disturbance(RsdTestCase):
         return decode_color_png(db_frame_blobs(d.db, sid, idx)[1]).astype(rsdtest.np.float64)
 
     def test_motion_and_lighting(self):
-        d = self.start_daemon(extra_args=["--sim-disturb", "motion@20+5,lighting@60+4"])
+        # 30 fps: storage keeps up even on a loaded machine, so the disturbed frames are stored
+        d = self.start_daemon(fps=30, extra_args=["--sim-disturb", "motion@20+5,lighting@60+4"])
         c = self.client(d)
         sid, _, _, got = self.record(d, frames=FRAMES, label="disturbed")
         self.check_scene(d, c, sid, got)

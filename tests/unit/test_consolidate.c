@@ -125,7 +125,7 @@ static void test_depth_median(void) {
 /* ---- Step 1: colour median ------------------------------------------------------------- */
 
 static void test_color_median(void) {
-        static const int ns[] = { 1, 2, 3, 4, 9, 10, 33 };
+        static const int ns[] = { 1, 2, 3, 4, 9, 10, 33, 254, 255, 256 };   /* 256: past the byte lanes */
         const int w = 19, h = 11, ne = w * h * 3;
         rsd_rng g;
 
@@ -425,7 +425,7 @@ static void test_finish(void) {
 /* ---- Step 8: noise ------------------------------------------------------------------------ */
 
 static void test_noise(void) {
-        const int w = 40, h = 30, npx = w * h;
+        const int w = 41, h = 30, npx = w * h;        /* not a multiple of 16: the scalar tail */
         rsd_consolidate_params p;
         rsd_noise_stats st;
         rsd_rng g;
