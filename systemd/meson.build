@@ -1,29 +1,20 @@
 systemd_dep = dependency('systemd', required : false)
 
-unitdir = get_option('systemdsystemunitdir')
-if unitdir == '' and systemd_dep.found()
-  unitdir = systemd_dep.get_variable(pkgconfig : 'systemdsystemunitdir',
-    pkgconfig_define : ['rootprefix', get_option('prefix')], default_value : '')
-endif
-if unitdir == ''
-  unitdir = get_option('prefix') / 'lib/systemd/system'
-endif
-sysusersdir = get_option('sysusersdir')
-if sysusersdir == '' and systemd_dep.found()
-  sysusersdir = systemd_dep.get_variable(pkgconfig : 'sysusersdir',
-    pkgconfig_define : ['prefix', get_option('prefix')], default_value : '')
-endif
-if sysusersdir == ''
-  sysusersdir = get_option('prefix') / 'lib/sysusers.d'
-endif
-tmpfilesdir = get_option('tmpfilesdir')
-if tmpfilesdir == '' and systemd_dep.found()
-  tmpfilesdir = systemd_dep.get_variable(pkgconfig : 'tmpfilesdir',
-    pkgconfig_define : ['prefix', get_option('prefix')], default_value : '')
-endif
-if tmpfilesdir == ''
-  tmpfilesdir = get_option('prefix') / 'lib/tmpfiles.d'
-endif
+# Each directory: the option if set, else systemd.pc's variable, else a fallback under prefix.
+dirs = {}
+foreach d : [['systemdsystemunitdir', 'rootprefix', 'lib/systemd/system'],
+             ['sysusersdir', 'prefix', 'lib/sysusers.d'],
+             ['tmpfilesdir', 'prefix', 'lib/tmpfiles.d']]
+  v = get_option(d[0])
+  if v == '' and systemd_dep.found()
+    v = systemd_dep.get_variable(pkgconfig : d[0], pkgconfig_define : [d[1], get_option('prefix')],
+      default_value : '')
+  endif
+  dirs += {d[0] : v != '' ? v : get_option('prefix') / d[2]}
+endforeach
+unitdir = dirs['systemdsystemunitdir']
+sysusersdir = dirs['sysusersdir']
+tmpfilesdir = dirs['tmpfilesdir']
 udevrulesdir = get_option('udevrulesdir')
 if udevrulesdir == ''
   udevrulesdir = get_option('prefix') / 'lib/udev/rules.d'   # there is no udev.pc

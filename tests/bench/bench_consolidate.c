@@ -309,9 +309,10 @@ int main(int argc, char **argv) {
         size_t lib_bytes = (size_t)b.threads * (64 * (size_t)b.n * 2);     /* one tile per thread */
         printf("C depth median: %.3f s (min of %d, median %.3f), 1 thread %.3f s; %.0f Mpx-samples/s\n", tmed, b.repeat,
                tmed_all, tmed1, b.n * npx / tmed / 1e6);
-        printf("  memory: peak RSS %.1f MB = %.2fx the depth stack; above stack+outputs %.1f MB "
-               "(library scratch %.2f MB by construction)\n", mb(rss_peak_bytes()), rss_peak_bytes() / depth_bytes,
-               mb(extra), mb(lib_bytes));
+        printf("  memory: process peak RSS %.1f MB = %.2fx the raw stacks (depth+colour, held by the caller); "
+               "the median's own peak above stack+outputs %.1f MB measured, %.2f MB scratch by construction "
+               "(outputs %.1f MB)\n", mb(rss_peak_bytes()), rss_peak_bytes() / (depth_bytes + color_bytes), mb(extra),
+               mb(lib_bytes), mb(npx * 6.0));
         printf("  stack read rate %.1f GB/s\n", depth_bytes / tmed / 1e9);
         int64_t nz = 0;
         for (size_t i = 0; i < npx; i++)
@@ -373,8 +374,9 @@ int main(int argc, char **argv) {
         int64_t closed = 0;
         for (size_t i = 0; i < npx; i++)
                 closed += res.closed_mask[i] && res.median[i] > 0;
-        printf("  closing removed %lld valid median px; peak RSS above stack %.1f MB (%.3fx the depth+colour stack)\n",
-               (long long)closed, mb(extra_all), extra_all / (depth_bytes + color_bytes));
+        printf("  closing removed %lld valid median px; peak RSS above the stacks %.1f MB (%.3fx the raw stacks), "
+               "process peak %.2fx the raw stacks\n", (long long)closed, mb(extra_all),
+               extra_all / (depth_bytes + color_bytes), rss_peak_bytes() / (depth_bytes + color_bytes));
         rsd_consolidate_result_free(&res);
 
         /* The hole fill alone on a harder case: everything the closing left, plus 20% holes. */
