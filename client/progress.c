@@ -40,7 +40,8 @@ static unsigned columns(void) {
         return c > 0 && c < 10000 ? (unsigned)c : 80;
 }
 
-void progress_update(progress *p, uint64_t done, uint64_t total, const char *detail, double eta_s) {
+/* with_counts: "45/200 frames  22%"; without (a fraction of work): "22%" alone. */
+static void update(progress *p, uint64_t done, uint64_t total, bool with_counts, const char *detail, double eta_s) {
         if (p->mode == PROGRESS_OFF)
                 return;
         if (done > total)
@@ -57,8 +58,12 @@ void progress_update(progress *p, uint64_t done, uint64_t total, const char *det
                 if (decile <= p->last_decile || decile == 0)
                         return;
                 p->last_decile = decile;
-                fprintf(stderr, "%s: %" PRIu64 "/%" PRIu64 "%s (%u%%)%s%s%s%s\n", p->title, done, total, p->unit, pct,
-                        detail && *detail ? ", " : "", detail ? detail : "", *eta ? ", " : "", eta);
+                if (with_counts)
+                        fprintf(stderr, "%s: %" PRIu64 "/%" PRIu64 "%s (%u%%)%s%s%s%s\n", p->title, done, total, p->unit,
+                                pct, detail && *detail ? ", " : "", detail ? detail : "", *eta ? ", " : "", eta);
+                else
+                        fprintf(stderr, "%s: %u%%%s%s%s%s\n", p->title, pct, detail && *detail ? ", " : "",
+                                detail ? detail : "", *eta ? ", " : "", eta);
                 fflush(stderr);
                 return;
         }
@@ -78,8 +83,11 @@ void progress_update(progress *p, uint64_t done, uint64_t total, const char *det
                 char counts[64], tail[256];
                 /* Fixed widths, so that the bar does not jump as the numbers grow. */
                 int digits = snprintf(NULL, 0, "%" PRIu64, total);
-                snprintf(counts, sizeof(counts), "%*" PRIu64 "/%" PRIu64 "%s %3u%%", digits, done, total,
-                         with_unit ? p->unit : "", pct);
+                if (with_counts)
+                        snprintf(counts, sizeof(counts), "%*" PRIu64 "/%" PRIu64 "%s %3u%%", digits, done, total,
+                                 with_unit ? p->unit : "", pct);
+                else
+                        snprintf(counts, sizeof(counts), "%3u%%", pct);
                 snprintf(tail, sizeof(tail), "%s%s%s%s", with_detail ? "  " : "", with_detail ? detail : "",
                          *eta ? "  " : "", eta);
                 int fixed = (int)(strlen(p->title) + strlen(counts) + strlen(tail));
@@ -104,6 +112,18 @@ void progress_update(progress *p, uint64_t done, uint64_t total, const char *det
         fprintf(stderr, "\r%s\033[K", line);
         fflush(stderr);
         p->drawn = true;
+}
+
+void progress_update(progress *p, uint64_t done, uint64_t total, const char *detail, double eta_s) {
+        update(p, done, total, true, detail, eta_s);
+}
+
+void progress_update_fraction(progress *p, double fraction, const char *detail, double eta_s) {
+        if (!(fraction >= 0))           /* also NaN */
+                fraction = 0;
+        if (fraction > 1)
+                fraction = 1;
+        update(p, (uint64_t)(fraction * 1000.0 + 0.5), 1000, false, detail, eta_s);
 }
 
 void progress_clear(progress *p) {

@@ -28,6 +28,9 @@ void progress_init(progress *p, progress_mode mode, const char *title, const cha
 /* done/total plus a free-form detail ("3 dropped, 0 flagged, 30.1 fps") and the time left
  * (negative: unknown). Bars are redrawn at most 20 times per second unless final. */
 void progress_update(progress *p, uint64_t done, uint64_t total, const char *detail, double eta_s);
+/* The same for work measured as a fraction in 0..1 (a job's progress): the bar and the
+ * percentage, no counts. */
+void progress_update_fraction(progress *p, double fraction, const char *detail, double eta_s);
 /* Removes the bar from the screen (nothing for lines). */
 void progress_clear(progress *p);
 /* Prints a line of text on stderr without garbling the bar. */

@@ -37,6 +37,14 @@ int64_t arg_frames = -1, arg_width = -1, arg_height = -1, arg_fps = -1;
 const char *arg_label = NULL;
 const char *arg_state = NULL;
 bool arg_no_wait = false;
+const char *arg_format = NULL;
+bool arg_all = false;
+double arg_motion_threshold = NAN, arg_motion_max_fraction = NAN;
+int64_t arg_min_kept = -1, arg_close_diameter = -1, arg_max_frames = -1;
+int64_t arg_frame = -1;
+bool arg_show_frames = false;
+bool arg_no_noise = false, arg_noise_png = false;
+const char *arg_job_state = NULL;
 
 static const char *arg_socket = NULL;
 static bool arg_help = false, arg_version = false, arg_list_commands = false, arg_list_options = false;
@@ -143,6 +151,11 @@ static int parse_int(const char *s, int64_t min, int64_t max, int64_t *ret) {
 
 int parse_id(const char *s, int64_t *ret) {
         return parse_int(s, 1, (int64_t)1 << 53, ret);
+}
+
+int oom(void) {
+        fprintf(stderr, "rsdctl: out of memory\n");
+        return EXIT_CONNECT;
 }
 
 /* jq-style pretty printing, two spaces per level; scalars (and their escaping) by cJSON. */
@@ -292,6 +305,18 @@ enum {
         ARG_FPS,
         ARG_NO_WAIT,
         ARG_STATE,
+        ARG_FORMAT,
+        ARG_ALL,
+        ARG_MOTION_THRESHOLD,
+        ARG_MOTION_MAX_FRACTION,
+        ARG_MIN_KEPT,
+        ARG_CLOSE_DIAMETER,
+        ARG_MAX_FRAMES,
+        ARG_FRAME,
+        ARG_SHOW_FRAMES,
+        ARG_NO_NOISE,
+        ARG_NOISE_PNG,
+        ARG_JOB_STATE,
 };
 
 typedef struct option_def {
@@ -331,6 +356,53 @@ static const option_def list_options[] = {
         { "label", 0, required_argument, ARG_LABEL, "LABEL", "Only scenes with exactly this label" },
         { "state", 0, required_argument, ARG_STATE, "STATE",
           "Only scenes in STATE: recording, complete,\nfailed or rejected" },
+};
+
+static const option_def import_options[] = {
+        { "label", 0, required_argument, ARG_LABEL, "LABEL", "A label for the new scene, up to 200 bytes" },
+        { "format", 0, required_argument, ARG_FORMAT, "FORMAT",
+          "What PATH holds: auto (the default: decided\nby its content), export, thesis or bag" },
+        { "no-wait", 0, no_argument, ARG_NO_WAIT, NULL, "Print the job id and return at once" },
+};
+
+static const option_def show_options[] = {
+        { "frames", 0, no_argument, ARG_SHOW_FRAMES, NULL,
+          "Also list every stored frame: index, time,\nmotion score and the consolidation's verdict" },
+};
+
+static const option_def process_options[] = {
+        { "all", 0, no_argument, ARG_ALL, NULL, "Process every scene that is complete or\nrejected, in one job" },
+        { "motion-threshold", 0, required_argument, ARG_MOTION_THRESHOLD, "X",
+          "A pixel moved when its colour differs from\nthe colour median by X or more (mean over\n"
+          "R, G, B; 0..255, default 102)" },
+        { "motion-max-fraction", 0, required_argument, ARG_MOTION_MAX_FRACTION, "F",
+          "Reject a frame when more than the fraction F\nof its pixels moved (0..1, default 0.0002)" },
+        { "min-kept", 0, required_argument, ARG_MIN_KEPT, "N",
+          "Reject the scene when it keeps at most N\nframes per 200 stored (default 50, scaled\n"
+          "to the scene's frame count)" },
+        { "close-diameter", 0, required_argument, ARG_CLOSE_DIAMETER, "D",
+          "Diameter in pixels of the disk that closes\nthe median's holes to remove speckle\n"
+          "(0..101, default 15)" },
+        { "max-frames", 0, required_argument, ARG_MAX_FRAMES, "N",
+          "Use only the first N stored frames (to study\nhow many frames a scene needs)" },
+        { "no-wait", 0, no_argument, ARG_NO_WAIT, NULL, "Print the job id and return at once" },
+};
+
+static const option_def render_options[] = {
+        { "frame", 0, required_argument, ARG_FRAME, "N",
+          "The raw frame to show, by index (default:\nthe first kept frame)" },
+};
+
+static const option_def export_options[] = {
+        { "no-noise", 0, no_argument, ARG_NO_NOISE, NULL,
+          "Leave out the per-frame noise files of a\nprocessed scene (dropout/, residual/)" },
+        { "noise-png", 0, no_argument, ARG_NOISE_PNG, NULL,
+          "Also write the thesis's 8-bit noise images\nnoise/NNNNNN.png (lossy, about 78 mm a level)" },
+};
+
+static const option_def job_list_options[] = {
+        { "state", 0, required_argument, ARG_JOB_STATE, "STATE",
+          "Only jobs in STATE: queued, running, done,\nfailed or cancelled" },
 };
 
 static int verb_status(int argc, char **argv);
@@ -394,6 +466,32 @@ static const verb verbs[] = {
                 OPTIONS(record_options),
         },
         {
+                .name = "scene import", .run = verb_scene_import, .min_args = 1, .max_args = 1,
+                .args = "PATH",
+                .summary = "Import a recording (export, thesis, .bag) as a scene",
+                .description =
+                        "Imports an existing recording as a new scene. rsdd reads PATH itself, in the\n"
+                        "background (a job), so PATH must be readable by the daemon's user: the system\n"
+                        "service runs as the user 'rsd' and sees home directories read-only. rsdctl makes\n"
+                        "PATH absolute before sending it.\n"
+                        "\n"
+                        "PATH is a directory in the export layout (camera.json, color/NNNNNN.png,\n"
+                        "depth/NNNNNN.png: what 'rsdctl scene export' writes), a directory in the thesis\n"
+                        "layout (depths/raw_NNNN.npy or depths/depth_NNNN.npy, uint16 millimetres, and\n"
+                        "images/color_NNNN.jpg; the intrinsics are D435 defaults), or a RealSense .bag\n"
+                        "file (ROS bag 2.0 as the RealSense Viewer records it; its colour is resampled to\n"
+                        "the depth grid). --format names the layout instead of letting rsdd decide by\n"
+                        "the content.\n"
+                        "\n"
+                        "rsdctl waits for the import, showing its progress on stderr, then shows the new\n"
+                        "scene as 'scene show' does. Ctrl-C cancels the import (a second Ctrl-C stops\n"
+                        "waiting); a cancelled or failed import leaves nothing in the database. Exits\n"
+                        "with status 1 when the import fails, with rsdd's reason on stderr (it names the\n"
+                        "file and the problem). With --no-wait, prints the job's id and returns at once\n"
+                        "('rsdctl job wait ID' waits for it later).\n",
+                OPTIONS(import_options),
+        },
+        {
                 .name = "scene list", .run = verb_scene_list, .min_args = 0, .max_args = 0,
                 .args = "",
                 .summary = "List scenes, newest first",
@@ -405,10 +503,65 @@ static const verb verbs[] = {
         {
                 .name = "scene show", .run = verb_scene_show, .min_args = 1, .max_args = 1,
                 .args = "ID",
-                .summary = "Show a scene's details",
+                .summary = "Show a scene's details and its consolidation",
                 .description =
-                        "Shows all fields of scene ID as 'key: value' lines; nested objects are flattened\n"
-                        "('camera.model: D435').\n",
+                        "Shows the fields of scene ID as 'key: value' lines; nested objects are flattened\n"
+                        "('camera.model: D435').\n"
+                        "\n"
+                        "A processed scene gets a section 'Consolidation': the frames kept and rejected,\n"
+                        "per reason with the indices of the rejected frames as ranges (20-24,60-63); the\n"
+                        "fill rates (the fraction of the image with depth) of the raw frames on average,\n"
+                        "of their median and of the final proxy ground truth; the holes left in the\n"
+                        "ground truth; how many of its pixels were measured and how many filled; the RMS\n"
+                        "of the kept frames' noise against it; the parameters used and the time each\n"
+                        "stage took.\n"
+                        "\n"
+                        "The per-frame records (index, timestamp, motion score, whether the frame was\n"
+                        "rejected and why) are listed with --frames only. With --json, the scene is\n"
+                        "printed as rsdd sends it, the per-frame records included.\n",
+                OPTIONS(show_options),
+        },
+        {
+                .name = "scene process", .run = verb_scene_process, .min_args = 0, .max_args = 1,
+                .args = "ID|--all",
+                .summary = "Consolidate scenes into proxy ground truth",
+                .description =
+                        "Consolidates scene ID, or with --all every scene that is complete or rejected,\n"
+                        "into a proxy ground truth, in the background (one job for all of them). Frames\n"
+                        "in which something moved or the lighting changed are rejected by comparing their\n"
+                        "colour with the per-pixel colour median; a scene that keeps too few frames is\n"
+                        "rejected; the per-pixel median of the kept frames' depth has its speckle removed\n"
+                        "by a closing and its holes filled by a cross-bilateral filter guided by the\n"
+                        "colour median; then the noise of every kept frame against the result is\n"
+                        "computed. Processing a scene again replaces its earlier result. The options\n"
+                        "override the consolidation's defaults.\n"
+                        "\n"
+                        "rsdctl waits for the job, showing its progress on stderr, then prints a table of\n"
+                        "the processed scenes: id, the state each ended in (complete, or rejected when\n"
+                        "it kept too few frames: a result, not an error), the frames kept and rejected\n"
+                        "and the fill rate of the ground truth; 'rsdctl scene show ID' has the details.\n"
+                        "With --json, prints the job's result, {\"scenes\": [{\"scene_id\", \"state\",\n"
+                        "\"kept\", \"rejected\", \"gt_fill\"}]}. Ctrl-C cancels the job, leaving the\n"
+                        "database as it was (a second Ctrl-C stops waiting). Exits with status 1 when\n"
+                        "the job fails or is cancelled. With --no-wait, prints the job's id and returns\n"
+                        "at once.\n",
+                OPTIONS(process_options),
+        },
+        {
+                .name = "scene render", .run = verb_scene_render, .min_args = 2, .max_args = 2,
+                .args = "ID OUT.png",
+                .summary = "Render a processed scene's consolidation as a PNG",
+                .description =
+                        "Renders processed scene ID as a PNG panel that a person reads at a glance: the\n"
+                        "colour median, the unfilled depth median, the median after the closing, the\n"
+                        "proxy ground truth (measured and filled pixels), one raw frame (--frame; by\n"
+                        "default the first kept one) with its residual against the ground truth and its\n"
+                        "dropout mask, and the motion score of every frame against the threshold.\n"
+                        "\n"
+                        "The image is written atomically to OUT.png (an existing file is replaced) and\n"
+                        "its path is printed (--json: {\"path\", \"bytes\"}). Fails (status 1) when the\n"
+                        "scene has not been processed.\n",
+                OPTIONS(render_options),
         },
         {
                 .name = "scene delete", .run = verb_scene_delete, .min_args = 1, .max_args = 1,
@@ -429,21 +582,71 @@ static const verb verbs[] = {
         {
                 .name = "scene export", .run = verb_scene_export, .min_args = 2, .max_args = 2,
                 .args = "ID DIR",
-                .summary = "Write a scene's frames as PNG files to DIR",
+                .summary = "Write a scene's frames and consolidation to DIR",
                 .description =
                         "Writes scene ID to the directory DIR (created if needed) in the export layout:\n"
                         "DIR/camera.json (camera, intrinsics and scene metadata), DIR/depth/NNNNNN.png (16-bit\n"
                         "grey, Z16 units of depth_scale, 0 = no data) and DIR/color/NNNNNN.png (8-bit RGB).\n"
+                        "\n"
+                        "A processed scene also gets its consolidation: DIR/proxy_gt.png (16-bit, units\n"
+                        "of depth_scale, 0 = hole), DIR/proxy_gt.npy (float32 metres), DIR/proxy_gt_mask.png\n"
+                        "(255 measured, 128 filled, 0 hole), DIR/median.png (the unfilled median, 16-bit)\n"
+                        "and DIR/color_median.png; and for the kept frames their noise:\n"
+                        "DIR/dropout/NNNNNN.png (255 where the raw depth is 0) and DIR/residual/NNNNNN.npy\n"
+                        "(float32 metres, the raw depth minus the ground truth), with --noise-png also\n"
+                        "DIR/noise/NNNNNN.png. --no-noise leaves the per-frame noise files out.\n"
+                        "\n"
                         "Every file is written atomically; existing files are replaced. Reports the number\n"
-                        "of frames and bytes written (--json: {\"dir\", \"frames\", \"bytes\"}).\n",
+                        "of frames, files and bytes written (--json: {\"dir\", \"frames\", \"files\",\n"
+                        "\"bytes\"}). Ctrl-C stops between two files. 'rsdctl scene import DIR' reads such\n"
+                        "a directory back.\n",
+                OPTIONS(export_options),
+        },
+        {
+                .name = "job list", .run = verb_job_list, .min_args = 0, .max_args = 0,
+                .args = "",
+                .summary = "List background jobs, newest first",
+                .description =
+                        "Lists the 100 newest background jobs (imports, processing), optionally only those\n"
+                        "in a state: id, kind, state, progress, the scene concerned, when the job was\n"
+                        "created, and a detail: the stage of a running job, the error of a failed one,\n"
+                        "the outcome of a finished one.\n",
+                OPTIONS(job_list_options),
+        },
+        {
+                .name = "job show", .run = verb_job_show, .min_args = 1, .max_args = 1,
+                .args = "ID",
+                .summary = "Show a job's state, progress and result",
+                .description =
+                        "Shows job ID: its kind and state, progress and stage, the scene concerned, when\n"
+                        "it was created, started and finished, and its error or its result.\n",
+        },
+        {
+                .name = "job wait", .run = verb_job_wait, .min_args = 1, .max_args = 1,
+                .args = "ID",
+                .summary = "Wait until a job ends",
+                .description =
+                        "Waits until job ID ends, showing its progress on stderr, then shows it as 'job\n"
+                        "show' does. Exits with status 0 when the job is done, 1 when it failed or was\n"
+                        "cancelled. Ctrl-C stops waiting and leaves the job running ('rsdctl job cancel\n"
+                        "ID' stops it).\n",
+        },
+        {
+                .name = "job cancel", .run = verb_job_cancel, .min_args = 1, .max_args = 1,
+                .args = "ID",
+                .summary = "Cancel a queued or running job",
+                .description =
+                        "Cancels job ID, queued or running: it ends cancelled (a running job stops at its\n"
+                        "next check and leaves the database as it was). Fails with status 1 when the job\n"
+                        "has ended already.\n",
         },
         {
                 .name = "monitor", .run = verb_monitor, .min_args = 0, .max_args = UINT_MAX,
                 .args = "[TOPIC...]",
                 .summary = "Print events as they happen, until Ctrl-C",
                 .description =
-                        "Subscribes to the events of the topics given (scene, camera; default: all) and\n"
-                        "prints one line per event until interrupted or rsdd closes the connection: a\n"
+                        "Subscribes to the events of the topics given (scene, camera, job; default: all)\n"
+                        "and prints one line per event until interrupted or rsdd closes the connection: a\n"
                         "readable line, or with --json the notification as one JSON object per line.\n",
         },
         {
@@ -503,7 +706,10 @@ static void print_options(FILE *f, const option_def *opts, size_t n) {
                 option_synopsis(&opts[i], syn, sizeof(syn));
                 if (opts[i].short_name)
                         snprintf(sh, sizeof(sh), "-%c ", opts[i].short_name);
-                fprintf(f, "  %s%-21s ", sh, syn);
+                if (strlen(syn) > 21)
+                        fprintf(f, "  %s%s\n%27s", sh, syn, "");
+                else
+                        fprintf(f, "  %s%-21s ", sh, syn);
                 /* Continuation lines of the help text line up with its first line. */
                 for (const char *p = opts[i].help; *p; p++) {
                         fputc(*p, f);
@@ -537,7 +743,11 @@ static void print_commands(FILE *f, const char *group) {
                         continue;
                 char syn[128];
                 verb_synopsis(v, false, syn, sizeof(syn));
-                fprintf(f, "  %-26s %s\n", syn, v->summary);
+                /* A long synopsis gets the summary on a line of its own. */
+                if (strlen(syn) > 26)
+                        fprintf(f, "  %s\n  %-26s %s\n", syn, "", v->summary);
+                else
+                        fprintf(f, "  %-26s %s\n", syn, v->summary);
         }
 }
 
@@ -564,8 +774,9 @@ static void help_main(void) {
         printf("\n"
                "EXIT STATUS\n"
                "  0  Success.\n"
-               "  1  rsdd reported an error (its message on stderr), a recording ended failed,\n"
-               "     or 'scene export' could not write its files.\n"
+               "  1  rsdd reported an error (its message on stderr), a recording ended failed, a\n"
+               "     job (import, processing) failed or was cancelled, or 'scene export' or\n"
+               "     'scene render' could not write its files.\n"
                "  2  rsdd could not be reached, the connection broke or timed out, or it sent\n"
                "     something rsdctl does not understand.\n"
                "  3  Usage error: an unknown command or option, a bad argument. 'status' also\n"
@@ -594,8 +805,14 @@ static void help_main(void) {
                "  id=$(rsdctl scene record --no-wait --frames 50)\n"
                "  rsdctl scene list --state complete\n"
                "  rsdctl --json=short scene show 7\n"
+               "  rsdctl scene process 7\n"
+               "  rsdctl scene show 7 --frames\n"
+               "  rsdctl scene render 7 desk.png\n"
                "  rsdctl scene export 7 ~/data/desk\n"
-               "  rsdctl --json monitor scene\n"
+               "  rsdctl scene import /srv/data/desk.bag --label desk\n"
+               "  rsdctl scene process --all --motion-max-fraction 0.001\n"
+               "  rsdctl job list --state running\n"
+               "  rsdctl --json monitor scene job\n"
                "\n"
                "SEE ALSO\n"
                "  rsdd(8), proto/PROTOCOL.md (the protocol)\n"
@@ -716,6 +933,16 @@ static int parse_dim(const char *vn, const char *opt, const char *s, int64_t *re
         return 0;
 }
 
+static int parse_real(const char *vn, const char *opt, const char *s, double min, double max, double *ret) {
+        char *end;
+        errno = 0;
+        double v = strtod(s, &end);
+        if (errno || end == s || *end || !isfinite(v) || v < min || v > max || *s == ' ')
+                return usage_error(vn, "invalid value for %s: '%s' (expected a number %g..%g)", opt, s, min, max);
+        *ret = v;
+        return 0;
+}
+
 /* Handles option c; returns 0, an exit status > 0 for a usage error, or -1 when c is not
  * an option of these tables (the caller reports it). */
 static int handle_option(int c, const char *vn) {
@@ -787,6 +1014,55 @@ static int handle_option(int c, const char *vn) {
                                 return 0;
                         }
                 return usage_error(vn, "invalid --state '%s' (expected recording, complete, failed or rejected)",
+                                   optarg);
+        }
+        case ARG_FORMAT: {
+                static const char *const formats[] = { "auto", "export", "thesis", "bag" };
+                for (size_t i = 0; i < RSD_ARRAY_SIZE(formats); i++)
+                        if (strcmp(optarg, formats[i]) == 0) {
+                                arg_format = optarg;
+                                return 0;
+                        }
+                return usage_error(vn, "invalid --format '%s' (expected auto, export, thesis or bag)", optarg);
+        }
+        case ARG_ALL:
+                arg_all = true;
+                return 0;
+        case ARG_MOTION_THRESHOLD:
+                return parse_real(vn, "--motion-threshold", optarg, 0, 255, &arg_motion_threshold);
+        case ARG_MOTION_MAX_FRACTION:
+                return parse_real(vn, "--motion-max-fraction", optarg, 0, 1, &arg_motion_max_fraction);
+        case ARG_MIN_KEPT:
+                if (parse_int(optarg, 0, INT_MAX, &arg_min_kept) < 0)
+                        return usage_error(vn, "invalid --min-kept '%s' (expected an integer >= 0)", optarg);
+                return 0;
+        case ARG_CLOSE_DIAMETER:
+                if (parse_int(optarg, 0, 101, &arg_close_diameter) < 0)
+                        return usage_error(vn, "invalid --close-diameter '%s' (expected an integer 0..101)", optarg);
+                return 0;
+        case ARG_MAX_FRAMES:
+                return parse_dim(vn, "--max-frames", optarg, &arg_max_frames);
+        case ARG_FRAME:
+                if (parse_int(optarg, 0, INT_MAX, &arg_frame) < 0)
+                        return usage_error(vn, "invalid --frame '%s' (expected a frame index >= 0)", optarg);
+                return 0;
+        case ARG_SHOW_FRAMES:
+                arg_show_frames = true;
+                return 0;
+        case ARG_NO_NOISE:
+                arg_no_noise = true;
+                return 0;
+        case ARG_NOISE_PNG:
+                arg_noise_png = true;
+                return 0;
+        case ARG_JOB_STATE: {
+                static const char *const states[] = { "queued", "running", "done", "failed", "cancelled" };
+                for (size_t i = 0; i < RSD_ARRAY_SIZE(states); i++)
+                        if (strcmp(optarg, states[i]) == 0) {
+                                arg_job_state = optarg;
+                                return 0;
+                        }
+                return usage_error(vn, "invalid --state '%s' (expected queued, running, done, failed or cancelled)",
                                    optarg);
         }
         default:
@@ -1181,6 +1457,26 @@ static void print_event(const rpc_msg *m) {
                 const char *st = json_str(p, "state"), *model = json_str(p, "model"), *serial = json_str(p, "serial");
                 snprintf(line, sizeof(line), "camera %s%s%s%s%s", st ? st : "?", model ? ": " : "",
                          model ? model : "", serial ? " " : "", serial ? serial : "");
+        } else if (strcmp(m->method, "job.progress") == 0) {
+                double prog = 0;
+                json_num(p, "progress", &prog);
+                const char *kind = json_str(p, "kind"), *stage = json_str(p, "stage");
+                int64_t sid = json_int(p, "scene_id", -1);
+                char sc[48] = "";
+                if (sid > 0)
+                        snprintf(sc, sizeof(sc), ", scene %" PRId64, sid);
+                snprintf(line, sizeof(line), "job %" PRId64 " (%s): %s%s%s%s", json_int(p, "job_id", -1),
+                         kind ? kind : "?", fmt_percent(prog, 0, b, sizeof(b)), sc, stage ? ", " : "",
+                         stage ? stage : "");
+        } else if (strcmp(m->method, "job.state") == 0) {
+                const char *kind = json_str(p, "kind"), *st = json_str(p, "state"), *err = json_str(p, "error");
+                const cJSON *res = cJSON_GetObjectItemCaseSensitive(p, "result");
+                char summary[512] = "";
+                if (st && strcmp(st, "done") == 0 && res && !cJSON_IsNull(res))
+                        job_result_summary(res, summary, sizeof(summary));
+                snprintf(line, sizeof(line), "job %" PRId64 " (%s): %s%s%s%s%s", json_int(p, "job_id", -1),
+                         kind ? kind : "?", st ? st : "?", err || *summary ? ": " : "", err ? err : "",
+                         err && *summary ? "; " : "", summary);
         } else {
                 char *s = p ? cJSON_PrintUnformatted(p) : NULL;
                 snprintf(line, sizeof(line), "%s", s ? s : "");

@@ -1,5 +1,5 @@
 /* Shared state and helpers of rsdctl's verbs (rsdctl.c: options, verb table, help and the
- * small verbs; scene.c: the scene verbs). */
+ * small verbs; scene.c: the scene verbs; job.c: background jobs and waiting for them). */
 #pragma once
 #include <cJSON.h>
 #include <errno.h>
@@ -14,7 +14,7 @@
 /* Exit statuses, documented in --help. */
 enum {
         EXIT_OK = 0,
-        EXIT_DAEMON = 1,     /* the daemon reported an error, or a recording failed */
+        EXIT_DAEMON = 1,     /* the daemon reported an error, a recording or a job failed */
         EXIT_CONNECT = 2,    /* cannot connect, connection lost, timeout, protocol error */
         EXIT_USAGE = 3,      /* bad usage; for "status": rsdd is not running */
 };
@@ -38,6 +38,14 @@ extern int64_t arg_frames, arg_width, arg_height, arg_fps;   /* -1: not given */
 extern const char *arg_label;
 extern const char *arg_state;
 extern bool arg_no_wait;
+extern const char *arg_format;                              /* scene import */
+extern bool arg_all;                                        /* scene process */
+extern double arg_motion_threshold, arg_motion_max_fraction; /* NAN: not given */
+extern int64_t arg_min_kept, arg_close_diameter, arg_max_frames; /* -1: not given */
+extern int64_t arg_frame;                                   /* scene render; -1: not given */
+extern bool arg_show_frames;                                /* scene show --frames */
+extern bool arg_no_noise, arg_noise_png;                    /* scene export */
+extern const char *arg_job_state;                           /* job list */
 
 /* Connects to the daemon, or prints why not (naming the socket, suggesting how to start
  * rsdd) and returns the exit status: EXIT_CONNECT, or EXIT_USAGE for "status". */
@@ -50,6 +58,7 @@ int call_failed(rpc_client *c, int r);
 int usage_error(const char *verb, const char *fmt, ...) __attribute__((format(printf, 2, 3)));
 /* A scene id: a decimal integer 1..2^53. */
 int parse_id(const char *s, int64_t *ret);
+int oom(void);      /* "out of memory" on stderr; returns EXIT_CONNECT */
 
 /* Prints v on stdout as --json asks (pretty or one line). */
 void print_json(const cJSON *v);
@@ -72,11 +81,51 @@ _Noreturn void die_by_signal(int sig);
 
 /* Verbs of scene.c */
 int verb_scene_record(int argc, char **argv);
+int verb_scene_import(int argc, char **argv);
 int verb_scene_list(int argc, char **argv);
 int verb_scene_show(int argc, char **argv);
+int verb_scene_process(int argc, char **argv);
+int verb_scene_render(int argc, char **argv);
 int verb_scene_delete(int argc, char **argv);
 int verb_scene_cancel(int argc, char **argv);
 int verb_scene_export(int argc, char **argv);
 
-/* Shows a scene (scene.get result) as "key: value" lines. */
+/* Verbs of job.c */
+int verb_job_list(int argc, char **argv);
+int verb_job_show(int argc, char **argv);
+int verb_job_cancel(int argc, char **argv);
+int verb_job_wait(int argc, char **argv);
+
+/* Shows a scene (scene.get result) as "key: value" lines, its consolidation (when
+ * processed) as a section of its own; the per-frame records only as a count. */
 void print_scene(const cJSON *scene);
+/* "key: value" lines of an object's members, nested objects flattened ("camera.model"). */
+void print_fields(const cJSON *o, const char *prefix);
+/* The scenes of a process job's result ({"scenes":[{scene_id, state, kept, rejected,
+ * gt_fill}]}) as a table. Returns 0 or -ENOMEM. */
+int print_process_table(const cJSON *result);
+
+/* ---- jobs (job.c) ---- */
+
+/* events.subscribe to one topic; returns the exit status. */
+int subscribe_topic(rpc_client *c, const char *topic);
+
+/* How wait_job() reacts to Ctrl-C (after trap_signals()): cancel the job once and keep
+ * waiting for its end (scene import, scene process), or stop waiting (job wait). */
+typedef enum job_sigint {
+        JOB_SIGINT_CANCEL,
+        JOB_SIGINT_STOP,
+} job_sigint;
+
+/* Waits until job id ends, drawing a progress bar from its job.progress events. The caller
+ * subscribed to "job" events before creating the job or before checking that it had not
+ * ended. Returns EXIT_OK with *ret the params of the final job.state ({job_id, kind, state,
+ * error, result}; state done, failed or cancelled), or the exit status of a failure
+ * (reported on stderr). title: "import job 3". */
+int wait_job(rpc_client *c, int64_t id, const char *title, job_sigint on_sigint, cJSON **ret);
+/* Reports a job that did not end done ("rsdctl: import failed: ERROR") from its final
+ * job.state params; returns EXIT_DAEMON. what: "import". */
+int job_not_done(const cJSON *final, const char *what);
+
+/* One line about a job's result: "scene 8, 2 frames 640x480 (bag)". buf is returned. */
+char *job_result_summary(const cJSON *result, char *buf, size_t n);

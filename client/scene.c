@@ -1,5 +1,7 @@
-/* rsdctl's scene verbs: record (and wait), list, show, delete, cancel, export. */
+/* rsdctl's scene verbs: record (and wait), import, list, show, process, render, delete,
+ * cancel, export. */
 #include <inttypes.h>
+#include <limits.h>
 #include <math.h>
 #include <stdio.h>
 #include <stdlib.h>
@@ -11,11 +13,6 @@
 #include "client/table.h"
 #include "common/util.h"
 #include "proto/errors.h"
-
-static int oom(void) {
-        fprintf(stderr, "rsdctl: out of memory\n");
-        return EXIT_CONNECT;
-}
 
 static cJSON *id_params(int64_t id) {
         cJSON *p = cJSON_CreateObject();
@@ -44,16 +41,15 @@ static void fmt_number(double d, char *buf, size_t n) {
         }
 }
 
-static void print_fields(const cJSON *o, const char *prefix) {
-        const cJSON *it;
-        cJSON_ArrayForEach(it, o) {
+static void print_field(const cJSON *it, const char *prefix) {
+        {
                 char key[256], num[64], size[32];
                 snprintf(key, sizeof(key), "%s%s", prefix, it->string ? it->string : "?");
                 if (cJSON_IsObject(it)) {
                         char sub[260];
                         snprintf(sub, sizeof(sub), "%s.", key);
                         print_fields(it, sub);
-                        continue;
+                        return;
                 }
                 char *ek = str_escape(key);
                 if (cJSON_IsString(it)) {
@@ -80,22 +76,374 @@ static void print_fields(const cJSON *o, const char *prefix) {
         }
 }
 
+void print_fields(const cJSON *o, const char *prefix) {
+        const cJSON *it;
+        cJSON_ArrayForEach(it, o)
+                print_field(it, prefix);
+}
+
+/* Sorted frame indices as ranges, "20-24,60-63", at most max_len bytes of them, then
+ * " and N more". Returns a malloc'd string or NULL on OOM. */
+static char *format_ranges(int64_t *v, size_t n, size_t max_len) {
+        char *buf = NULL;
+        size_t len = 0;
+        FILE *f = open_memstream(&buf, &len);
+        if (!f)
+                return NULL;
+        for (size_t i = 1; i < n; i++)     /* insertion sort: already sorted in practice */
+                for (size_t j = i; j > 0 && v[j - 1] > v[j]; j--) {
+                        int64_t t = v[j];
+                        v[j] = v[j - 1];
+                        v[j - 1] = t;
+                }
+        size_t i = 0;
+        while (i < n) {
+                size_t j = i;
+                while (j + 1 < n && v[j + 1] <= v[j] + 1)
+                        j++;
+                fflush(f);
+                if (len > max_len) {
+                        fprintf(f, " and %zu more", n - i);
+                        break;
+                }
+                fprintf(f, "%s%" PRId64, i ? "," : "", v[i]);
+                if (v[j] != v[i])
+                        fprintf(f, "-%" PRId64, v[j]);
+                i = j + 1;
+        }
+        if (fclose(f) != 0) {
+                free(buf);
+                return NULL;
+        }
+        return buf;
+}
+
+typedef struct reason_group {
+        const char *reason;       /* borrowed from the scene */
+        int64_t *idx;
+        size_t n, cap;
+} reason_group;
+
+#define MAX_REASONS 16
+
+/* The rejected frames per reason, from the scene's per-frame records. */
+static int print_rejected(const cJSON *frames, int w) {
+        reason_group g[MAX_REASONS] = { 0 };
+        size_t n_groups = 0;
+        int r = 0;
+        const cJSON *fr;
+        cJSON_ArrayForEach(fr, frames) {
+                if (!cJSON_IsTrue(cJSON_GetObjectItemCaseSensitive(fr, "rejected")))
+                        continue;
+                const char *reason = json_str(fr, "reason");
+                if (!reason)
+                        reason = "unspecified";
+                size_t k = 0;
+                while (k < n_groups && strcmp(g[k].reason, reason) != 0)
+                        k++;
+                if (k == n_groups) {
+                        if (n_groups == MAX_REASONS)
+                                k = MAX_REASONS - 1;   /* the last one collects the rest */
+                        else
+                                g[n_groups++].reason = reason;
+                        if (k == MAX_REASONS - 1)
+                                g[k].reason = "other";
+                }
+                if (g[k].n == g[k].cap) {
+                        size_t cap = g[k].cap ? g[k].cap * 2 : 64;
+                        int64_t *t = realloc(g[k].idx, cap * sizeof(int64_t));
+                        if (!t) {
+                                r = -ENOMEM;
+                                goto finish;
+                        }
+                        g[k].idx = t;
+                        g[k].cap = cap;
+                }
+                g[k].idx[g[k].n++] = json_int(fr, "index", -1);
+        }
+        for (size_t k = 0; k < n_groups; k++) {
+                char *ranges = format_ranges(g[k].idx, g[k].n, 160);
+                char *line = NULL;
+                if (!ranges || asprintf(&line, "%s: %zu frame%s (%s)", g[k].reason, g[k].n, g[k].n == 1 ? "" : "s",
+                                        ranges) < 0) {
+                        free(ranges);
+                        r = -ENOMEM;
+                        goto finish;
+                }
+                if (k == 0)
+                        kv_print(stdout, w, "Rejected", "%s", line);
+                else {
+                        char *e = str_escape(line);
+                        printf("%*s  %s\n", w, "", e ? e : "");
+                        free(e);
+                }
+                free(line);
+                free(ranges);
+        }
+finish:
+        for (size_t k = 0; k < MAX_REASONS; k++)
+                free(g[k].idx);
+        return r;
+}
+
+/* "close_diameter 15, motion_threshold 102" from an object of numbers (and others). */
+static char *format_members(const cJSON *o, const char *unit) {
+        char *buf = NULL;
+        size_t len = 0;
+        FILE *f = open_memstream(&buf, &len);
+        if (!f)
+                return NULL;
+        const cJSON *it;
+        bool first = true;
+        cJSON_ArrayForEach(it, o) {
+                char num[64];
+                fprintf(f, "%s%s ", first ? "" : ", ", it->string ? it->string : "?");
+                first = false;
+                if (cJSON_IsNumber(it) && *unit)
+                        fprintf(f, "%.*f%s", fabs(it->valuedouble) < 100 ? 1 : 0, it->valuedouble, unit);
+                else if (cJSON_IsNumber(it)) {
+                        fmt_number(it->valuedouble, num, sizeof(num));
+                        fputs(num, f);
+                } else if (cJSON_IsString(it))
+                        fputs(it->valuestring, f);
+                else if (cJSON_IsBool(it))
+                        fputs(cJSON_IsTrue(it) ? "yes" : "no", f);
+                else if (cJSON_IsNull(it))
+                        fputs("-", f);
+                else {
+                        char *s = cJSON_PrintUnformatted(it);
+                        fputs(s ? s : "?", f);
+                        free(s);
+                }
+        }
+        if (fclose(f) != 0) {
+                free(buf);
+                return NULL;
+        }
+        return buf;
+}
+
+/* kv_print() of a ", "-separated list, wrapped at 79 columns after a comma; continuation
+ * lines are indented under the value. */
+static void kv_print_wrapped(int w, const char *key, const char *list) {
+        char *e = str_escape(list);
+        if (!e)
+                return;
+        size_t col = (size_t)printf("%*s: ", w, key);
+        const size_t indent = (size_t)w + 2;
+        bool first = true;
+        for (char *p = e; *p;) {
+                char *sep = strstr(p, ", ");
+                size_t n = sep ? (size_t)(sep - p) + 1 : strlen(p);   /* with the comma */
+                if (!first && col + 1 + n > 79) {
+                        printf("\n%*s", (int)indent, "");
+                        col = indent;
+                } else if (!first) {
+                        putchar(' ');
+                        col++;
+                }
+                fwrite(p, 1, n, stdout);
+                col += n;
+                first = false;
+                p += n;
+                if (*p == ' ')
+                        p++;
+        }
+        putchar('\n');
+        free(e);
+}
+
+/* The consolidation of a processed scene (scene.get's "processing"), for people. */
+static int print_consolidation(const cJSON *scene, const cJSON *pr) {
+        const int w = 11;
+        char b1[64], b2[32], b3[32];
+        double v, raw, med, gt;
+        printf("\nConsolidation:\n");
+        const char *at = json_str(pr, "processed_at"), *verdict = json_str(pr, "verdict");
+        if (at || verdict)
+                kv_print(stdout, w, "Processed", "%s%s%s%s", at ? fmt_timestamp(at, false, true, b1, sizeof(b1)) : "",
+                         at && verdict ? ", " : "", verdict ? "verdict " : "", verdict ? verdict : "");
+        int64_t kept = json_int(pr, "kept", -1), rejected = json_int(pr, "rejected", -1);
+        const cJSON *frames = cJSON_GetObjectItemCaseSensitive(scene, "frames");
+        int64_t used = json_int(pr, "frames", -1);   /* frames considered (--max-frames) */
+        char of[48] = "";
+        if (used >= 0)
+                snprintf(of, sizeof(of), " of %" PRId64 " processed", used);
+        if (kept >= 0 || rejected >= 0)
+                kv_print(stdout, w, "Frames", "%" PRId64 " kept, %" PRId64 " rejected%s", kept < 0 ? 0 : kept,
+                         rejected < 0 ? 0 : rejected, of);
+        if (rejected > 0) {
+                if (cJSON_IsArray(frames)) {
+                        if (print_rejected(frames, w) < 0)
+                                return -ENOMEM;
+                } else
+                        kv_print(stdout, w, "Rejected", "%" PRId64 " frames (no per-frame records)", rejected);
+        }
+        bool has_raw = json_num(pr, "raw_fill", &raw), has_med = json_num(pr, "median_fill", &med),
+             has_gt = json_num(pr, "gt_fill", &gt);
+        if (has_raw || has_med || has_gt) {
+                char line[256] = "";
+                size_t len = 0;
+                if (has_raw)
+                        len += (size_t)snprintf(line + len, sizeof(line) - len, "raw frames %s",
+                                                fmt_percent(raw, 1, b2, sizeof(b2)));
+                if (has_med && len < sizeof(line))
+                        len += (size_t)snprintf(line + len, sizeof(line) - len, "%smedian %s", len ? ", " : "",
+                                                fmt_percent(med, 1, b2, sizeof(b2)));
+                if (has_gt && len < sizeof(line))
+                        snprintf(line + len, sizeof(line) - len, "%sground truth %s", len ? ", " : "",
+                                 fmt_percent(gt, 1, b2, sizeof(b2)));
+                kv_print(stdout, w, "Fill rate", "%s", line);
+        }
+        int64_t measured = json_int(pr, "measured", -1), filled = json_int(pr, "filled", -1),
+                holes = json_int(pr, "holes", -1);
+        int64_t pixels = 0;
+        if (measured >= 0 && filled >= 0 && holes >= 0)
+                pixels = measured + filled + holes;
+        if (pixels <= 0)
+                pixels = json_int(scene, "width", 0) * json_int(scene, "height", 0);
+        if (holes >= 0)
+                kv_print(stdout, w, "Holes", "%" PRId64 " pixel%s%s%s%s left in the ground truth", holes,
+                         holes == 1 ? "" : "s", pixels > 0 ? " (" : "",
+                         pixels > 0 ? fmt_percent((double)holes / (double)pixels, 2, b2, sizeof(b2)) : "",
+                         pixels > 0 ? ")" : "");
+        if (measured >= 0 && filled >= 0) {
+                if (pixels > 0)
+                        kv_print(stdout, w, "Pixels", "%" PRId64 " measured (%s), %" PRId64 " filled (%s)", measured,
+                                 fmt_percent((double)measured / (double)pixels, 1, b2, sizeof(b2)), filled,
+                                 fmt_percent((double)filled / (double)pixels, 1, b3, sizeof(b3)));
+                else
+                        kv_print(stdout, w, "Pixels", "%" PRId64 " measured, %" PRId64 " filled", measured, filled);
+        }
+        if (json_num(pr, "noise_rms_m", &v))
+                kv_print(stdout, w, "Noise RMS", "%.2f mm", v * 1000.0);
+        else if (cJSON_HasObjectItem(pr, "noise_rms_m"))
+                kv_print(stdout, w, "Noise RMS", "-");
+        const cJSON *params = cJSON_GetObjectItemCaseSensitive(pr, "params");
+        if (cJSON_IsObject(params) && params->child) {
+                char *t = format_members(params, "");
+                if (!t)
+                        return -ENOMEM;
+                kv_print_wrapped(w, "Parameters", t);
+                free(t);
+        }
+        const cJSON *st = cJSON_GetObjectItemCaseSensitive(pr, "stage_ms");
+        if (cJSON_IsObject(st) && st->child) {
+                char *t = format_members(st, " ms");
+                if (!t)
+                        return -ENOMEM;
+                double total = 0;
+                const cJSON *it;
+                cJSON_ArrayForEach(it, st)
+                        if (cJSON_IsNumber(it))
+                                total += it->valuedouble;
+                char *line = NULL;
+                if (asprintf(&line, "%s, total %.0f ms", t, total) < 0) {
+                        free(t);
+                        return -ENOMEM;
+                }
+                kv_print_wrapped(w, "Stage times", line);
+                free(line);
+                free(t);
+        }
+        return 0;
+}
+
+/* The per-frame records as a table (scene show --frames). */
+static int print_frame_table(const cJSON *frames) {
+        table *t = table_new("FRAME", "TIME_MS", "MOTION", "REJECTED", "REASON", NULL);
+        if (!t)
+                return -ENOMEM;
+        table_set_precision(t, 1, 1);
+        table_set_precision(t, 2, 6);
+        int r = 0;
+        const cJSON *fr;
+        cJSON_ArrayForEach(fr, frames) {
+                if (table_add_json(t, TABLE_INT, cJSON_GetObjectItemCaseSensitive(fr, "index")) < 0 ||
+                    table_add_json(t, TABLE_DOUBLE, cJSON_GetObjectItemCaseSensitive(fr, "timestamp_ms")) < 0 ||
+                    table_add_json(t, TABLE_DOUBLE, cJSON_GetObjectItemCaseSensitive(fr, "motion_score")) < 0 ||
+                    table_add_json(t, TABLE_BOOL, cJSON_GetObjectItemCaseSensitive(fr, "rejected")) < 0 ||
+                    table_add_json(t, TABLE_STRING, cJSON_GetObjectItemCaseSensitive(fr, "reason")) < 0) {
+                        r = -ENOMEM;
+                        goto finish;
+                }
+        }
+        putchar('\n');
+        r = table_print(t, stdout, arg_legend);
+finish:
+        table_free(t);
+        return r;
+}
+
+static int print_scene_full(const cJSON *scene, bool with_frames) {
+        const cJSON *it, *frames = NULL, *processing = NULL;
+        cJSON_ArrayForEach(it, scene) {
+                const char *k = it->string ? it->string : "";
+                if (strcmp(k, "frames") == 0 && cJSON_IsArray(it)) {
+                        /* Long: a count here, the records with --frames. */
+                        int n = cJSON_GetArraySize(it);
+                        frames = it;
+                        printf("frames: %d per-frame record%s (%s)\n", n, n == 1 ? "" : "s",
+                               with_frames ? "listed below" : "listed with --frames");
+                } else if (strcmp(k, "processing") == 0 && cJSON_IsObject(it))
+                        processing = it;   /* a section of its own */
+                else if (strcmp(k, "processing") == 0 && cJSON_IsNull(it))
+                        printf("processing: - (not processed)\n");
+                else
+                        print_field(it, "");
+        }
+        if (processing && print_consolidation(scene, processing) < 0)
+                return -ENOMEM;
+        if (with_frames) {
+                if (frames)
+                        return print_frame_table(frames);
+                fprintf(stderr, "rsdctl: rsdd sent no per-frame records for this scene\n");
+        }
+        return 0;
+}
+
 void print_scene(const cJSON *scene) {
-        print_fields(scene, "");
+        if (print_scene_full(scene, false) < 0)
+                oom();
+}
+
+int print_process_table(const cJSON *result) {
+        table *t = table_new("ID", "STATE", "KEPT", "REJECTED", "GT_FILL", NULL);
+        if (!t)
+                return -ENOMEM;
+        table_set_precision(t, 4, 1);
+        int r = 0;
+        const cJSON *sc;
+        cJSON_ArrayForEach(sc, cJSON_GetObjectItemCaseSensitive(result, "scenes")) {
+                if (table_add_json(t, TABLE_INT, cJSON_GetObjectItemCaseSensitive(sc, "scene_id")) < 0 ||
+                    table_add_json(t, TABLE_STRING, cJSON_GetObjectItemCaseSensitive(sc, "state")) < 0 ||
+                    table_add_json(t, TABLE_INT, cJSON_GetObjectItemCaseSensitive(sc, "kept")) < 0 ||
+                    table_add_json(t, TABLE_INT, cJSON_GetObjectItemCaseSensitive(sc, "rejected")) < 0 ||
+                    table_add_json(t, TABLE_PERCENT, cJSON_GetObjectItemCaseSensitive(sc, "gt_fill")) < 0) {
+                        r = -ENOMEM;
+                        goto finish;
+                }
+        }
+        if (table_rows(t) > 0 || arg_legend)
+                r = table_print(t, stdout, arg_legend);
+finish:
+        table_free(t);
+        return r;
 }
 
 /* Fetches scene id and prints it (JSON or fields). Returns the exit status. */
-static int show_scene(rpc_client *c, int64_t id) {
+static int show_scene(rpc_client *c, int64_t id, bool with_frames) {
         rpc_msg *m = NULL;
         int r = rpc_call(c, "scene.get", id_params(id), &m);
         if (r != 0)
                 return call_failed(c, r);
+        r = EXIT_OK;
         if (arg_json)
                 print_json(m->result);
-        else
-                print_scene(m->result);
+        else if (print_scene_full(m->result, with_frames) < 0)
+                r = oom();
         rpc_msg_free(m);
-        return EXIT_OK;
+        return r;
 }
 
 int verb_scene_show(_unused_ int argc, char **argv) {
@@ -106,7 +454,7 @@ int verb_scene_show(_unused_ int argc, char **argv) {
         rpc_client *c = NULL;
         r = connect_daemon(&c, false);
         if (r == EXIT_OK)
-                r = show_scene(c, id);
+                r = show_scene(c, id, arg_show_frames);
         rpc_client_free(c);
         return r;
 }
@@ -391,7 +739,7 @@ int verb_scene_record(_unused_ int argc, _unused_ char **argv) {
 
         /* The scene as 'scene show' has it; when that fails (rsdd stopping ends a recording
          * and then the connection), the outcome is still reported from the notification. */
-        r = show_scene(c, id);
+        r = show_scene(c, id, false);
         if (strcmp(final_state, "complete") != 0) {
                 char *e = str_escape(reason ? reason : "no reason given");
                 if (strcmp(final_state, "failed") == 0)
@@ -407,6 +755,325 @@ int verb_scene_record(_unused_ int argc, _unused_ char **argv) {
 finish:
         free(final_state);
         free(reason);
+        rpc_msg_free(m);
+        rpc_client_free(c);
+        return r;
+}
+
+/* ---- import, process: background jobs ---- */
+
+/* Connects and, unless --no-wait, subscribes to job events (before the job exists, so
+ * that none of its events can be missed) with Ctrl-C trapped to cancel it. */
+static int connect_for_job(rpc_client **ret) {
+        rpc_client *c = NULL;
+        int r = connect_daemon(&c, false);
+        if (r != EXIT_OK)
+                return r;
+        if (!arg_no_wait) {
+                static const int sigs[] = { SIGINT };
+                trap_signals(c, sigs, RSD_ARRAY_SIZE(sigs));
+                r = subscribe_topic(c, "job");
+                if (r != EXIT_OK) {
+                        rpc_client_free(c);
+                        return r;
+                }
+        }
+        *ret = c;
+        return EXIT_OK;
+}
+
+/* The job id of a scene.import / scene.process result, or -1 after a message. */
+static int64_t job_id_of(const rpc_msg *m, const char *method) {
+        int64_t id = json_int(m->result, "job_id", -1);
+        if (id < 0)
+                fprintf(stderr, "rsdctl: protocol error: %s returned no job_id\n", method);
+        return id;
+}
+
+static bool notes_enabled(void) {
+        return progress_mode_pick(arg_progress, true) != PROGRESS_OFF;
+}
+
+int verb_scene_import(_unused_ int argc, char **argv) {
+        /* rsdd resolves nothing relative to its own working directory. */
+        char *path = realpath(argv[0], NULL);
+        if (!path) {
+                char *e = str_escape(argv[0]);
+                fprintf(stderr, "rsdctl: cannot import '%s': %s\n", e ? e : "", strerror(errno));
+                free(e);
+                return EXIT_DAEMON;
+        }
+        rpc_client *c = NULL;
+        rpc_msg *m = NULL;
+        cJSON *final = NULL;
+        int r = connect_for_job(&c);
+        if (r != EXIT_OK) {
+                free(path);
+                return r;
+        }
+        cJSON *params = cJSON_CreateObject();
+        if (!params || !cJSON_AddStringToObject(params, "path", path) ||
+            (arg_label && !cJSON_AddStringToObject(params, "label", arg_label)) ||
+            (arg_format && !cJSON_AddStringToObject(params, "format", arg_format))) {
+                cJSON_Delete(params);
+                r = oom();
+                goto finish;
+        }
+        r = rpc_call(c, "scene.import", params, &m);
+        if (r != 0) {
+                r = call_failed(c, r);
+                goto finish;
+        }
+        int64_t job = job_id_of(m, "scene.import");
+        if (job < 0) {
+                r = EXIT_CONNECT;
+                goto finish;
+        }
+        if (arg_no_wait) {
+                if (arg_json)
+                        print_json(m->result);
+                else
+                        printf("%" PRId64 "\n", job);
+                r = EXIT_OK;
+                goto finish;
+        }
+        m = rpc_msg_free(m);
+        if (notes_enabled()) {
+                char *e = str_escape(path);
+                fprintf(stderr, "Importing %s as job %" PRId64 "%s\n", e ? e : "", job,
+                        progress_mode_pick(arg_progress, true) == PROGRESS_BAR ? ". Ctrl-C cancels." : "");
+                free(e);
+        }
+        char title[64];
+        snprintf(title, sizeof(title), "import job %" PRId64, job);
+        r = wait_job(c, job, title, JOB_SIGINT_CANCEL, &final);
+        if (r != EXIT_OK)
+                goto finish;
+        if (strcmp(json_str(final, "state"), "done") != 0) {
+                if (arg_json)
+                        print_json(final);
+                r = job_not_done(final, "import");
+                goto finish;
+        }
+        int64_t sid = json_int(cJSON_GetObjectItemCaseSensitive(final, "result"), "scene_id", -1);
+        if (sid < 0) {
+                fprintf(stderr, "rsdctl: protocol error: the import job's result has no scene_id\n");
+                r = EXIT_CONNECT;
+                goto finish;
+        }
+        r = show_scene(c, sid, false);
+finish:
+        cJSON_Delete(final);
+        rpc_msg_free(m);
+        rpc_client_free(c);
+        free(path);
+        return r;
+}
+
+int verb_scene_process(int argc, char **argv) {
+        int64_t id = -1;
+        if (argc == 1 && arg_all)
+                return usage_error("scene process", "give a scene ID or --all, not both");
+        if (argc == 0 && !arg_all)
+                return usage_error("scene process", "'scene process' needs a scene ID or --all");
+        if (argc == 1) {
+                int k = get_id_arg("scene process", argv[0], &id);
+                if (k)
+                        return k;
+        }
+        rpc_client *c = NULL;
+        rpc_msg *m = NULL;
+        cJSON *final = NULL;
+        int r = connect_for_job(&c);
+        if (r != EXIT_OK)
+                return r;
+        cJSON *params = cJSON_CreateObject();
+        bool ok = params != NULL;
+        if (ok && id > 0)
+                ok = cJSON_AddNumberToObject(params, "id", (double)id);
+        if (ok && arg_all)
+                ok = cJSON_AddTrueToObject(params, "all");
+        if (ok && !isnan(arg_motion_threshold))
+                ok = cJSON_AddNumberToObject(params, "motion_threshold", arg_motion_threshold);
+        if (ok && !isnan(arg_motion_max_fraction))
+                ok = cJSON_AddNumberToObject(params, "motion_max_fraction", arg_motion_max_fraction);
+        if (ok && arg_min_kept >= 0)
+                ok = cJSON_AddNumberToObject(params, "min_kept", (double)arg_min_kept);
+        if (ok && arg_close_diameter >= 0)
+                ok = cJSON_AddNumberToObject(params, "close_diameter", (double)arg_close_diameter);
+        if (ok && arg_max_frames > 0)
+                ok = cJSON_AddNumberToObject(params, "max_frames", (double)arg_max_frames);
+        if (!ok) {
+                cJSON_Delete(params);
+                r = oom();
+                goto finish;
+        }
+        r = rpc_call(c, "scene.process", params, &m);
+        if (r != 0) {
+                r = call_failed(c, r);
+                goto finish;
+        }
+        int64_t job = job_id_of(m, "scene.process");
+        if (job < 0) {
+                r = EXIT_CONNECT;
+                goto finish;
+        }
+        if (arg_no_wait) {
+                if (arg_json)
+                        print_json(m->result);
+                else
+                        printf("%" PRId64 "\n", job);
+                r = EXIT_OK;
+                goto finish;
+        }
+        if (notes_enabled()) {
+                const cJSON *ids = cJSON_GetObjectItemCaseSensitive(m->result, "scenes"), *x;
+                char list[160] = "";
+                size_t len = 0;
+                int n = cJSON_GetArraySize(ids), k = 0;
+                cJSON_ArrayForEach(x, ids) {
+                        if (len + 24 >= sizeof(list)) {
+                                snprintf(list + len, sizeof(list) - len, ", ...");
+                                break;
+                        }
+                        len += (size_t)snprintf(list + len, sizeof(list) - len, "%s%" PRId64, k++ ? ", " : "",
+                                                cJSON_IsNumber(x) ? (int64_t)x->valuedouble : -1);
+                }
+                const char *hint = progress_mode_pick(arg_progress, true) == PROGRESS_BAR ? ". Ctrl-C cancels." : "";
+                if (n == 1)
+                        fprintf(stderr, "Processing scene %s as job %" PRId64 "%s\n", list, job, hint);
+                else
+                        fprintf(stderr, "Processing %d scenes%s%s%s as job %" PRId64 "%s\n", n, n ? " (" : "", list,
+                                n ? ")" : "", job, hint);
+        }
+        m = rpc_msg_free(m);
+        char title[64];
+        snprintf(title, sizeof(title), "process job %" PRId64, job);
+        r = wait_job(c, job, title, JOB_SIGINT_CANCEL, &final);
+        if (r != EXIT_OK)
+                goto finish;
+        if (strcmp(json_str(final, "state"), "done") != 0) {
+                if (arg_json)
+                        print_json(final);
+                r = job_not_done(final, "processing");
+                goto finish;
+        }
+        const cJSON *res = cJSON_GetObjectItemCaseSensitive(final, "result");
+        if (!cJSON_IsArray(cJSON_GetObjectItemCaseSensitive(res, "scenes"))) {
+                fprintf(stderr, "rsdctl: protocol error: the process job's result has no \"scenes\" array\n");
+                r = EXIT_CONNECT;
+                goto finish;
+        }
+        r = EXIT_OK;
+        if (arg_json) {
+                print_json(res);
+                goto finish;
+        }
+        if (print_process_table(res) < 0) {
+                r = oom();
+                goto finish;
+        }
+        if (arg_legend) {
+                int n = 0, rejected = 0;
+                const cJSON *sc;
+                cJSON_ArrayForEach(sc, cJSON_GetObjectItemCaseSensitive(res, "scenes")) {
+                        const char *st = json_str(sc, "state");
+                        n++;
+                        rejected += st && strcmp(st, "rejected") == 0;
+                }
+                printf("\n%d scene%s processed", n, n == 1 ? "" : "s");
+                if (rejected)
+                        printf(", %d rejected (too few frames kept)", rejected);
+                printf(".\n");
+        }
+finish:
+        cJSON_Delete(final);
+        rpc_msg_free(m);
+        rpc_client_free(c);
+        return r;
+}
+
+/* ---- render ---- */
+
+static const char png_signature[8] = "\x89PNG\r\n\x1a\n";
+
+int verb_scene_render(_unused_ int argc, char **argv) {
+        int64_t id;
+        int r = get_id_arg("scene render", argv[0], &id);
+        if (r)
+                return r;
+        const char *out = argv[1];
+        if (!*out)
+                return usage_error("scene render", "OUT.png must not be empty");
+        rpc_client *c = NULL;
+        rpc_msg *m = NULL;
+        r = connect_daemon(&c, false);
+        if (r != EXIT_OK)
+                return r;
+        /* A Ctrl-C during the call stops before anything is written. */
+        static const int sigs[] = { SIGINT, SIGTERM };
+        trap_signals(c, sigs, RSD_ARRAY_SIZE(sigs));
+        cJSON *params = id_params(id);
+        if (!params || (arg_frame >= 0 && !cJSON_AddNumberToObject(params, "index", (double)arg_frame))) {
+                cJSON_Delete(params);
+                r = oom();
+                goto finish;
+        }
+        r = rpc_call(c, "scene.render", params, &m);
+        if (r != 0) {
+                r = call_failed(c, r);
+                goto finish;
+        }
+        if (got_signal)
+                die_by_signal(last_signal);
+        /* The PNG: the attachment named render.png, else the only PNG attachment. */
+        const cJSON *atts = cJSON_GetObjectItemCaseSensitive(m->result, "attachments"), *a;
+        const rsd_attachment *png = NULL;
+        size_t i = 0, n_png = 0;
+        cJSON_ArrayForEach(a, atts) {
+                if (i >= m->n_atts)
+                        break;
+                const char *name = json_str(a, "name"), *enc = json_str(a, "encoding");
+                if (name && strcmp(name, "render.png") == 0) {
+                        png = &m->atts[i];
+                        n_png = 1;
+                        break;
+                }
+                if (enc && strcmp(enc, "png") == 0 && n_png++ == 0)
+                        png = &m->atts[i];
+                i++;
+        }
+        if (!png || n_png != 1 || png->nbytes < sizeof(png_signature) ||
+            memcmp(png->data, png_signature, sizeof(png_signature)) != 0) {
+                fprintf(stderr, "rsdctl: protocol error: scene.render returned no PNG attachment\n");
+                r = EXIT_CONNECT;
+                goto finish;
+        }
+        int k = rsd_write_file_atomic(out, png->data, png->nbytes);
+        if (k < 0) {
+                char *e = str_escape(out);
+                fprintf(stderr, "rsdctl: cannot write %s: %s\n", e ? e : "", strerror(-k));
+                free(e);
+                r = EXIT_DAEMON;
+                goto finish;
+        }
+        if (arg_json) {
+                cJSON *o = cJSON_CreateObject();
+                if (!o || !cJSON_AddStringToObject(o, "path", out) ||
+                    !cJSON_AddNumberToObject(o, "bytes", (double)png->nbytes)) {
+                        cJSON_Delete(o);
+                        r = oom();
+                        goto finish;
+                }
+                print_json(o);
+                cJSON_Delete(o);
+        } else {
+                char *e = str_escape(out);
+                printf("%s\n", e ? e : out);
+                free(e);
+        }
+        r = EXIT_OK;
+finish:
         rpc_msg_free(m);
         rpc_client_free(c);
         return r;
@@ -458,6 +1125,67 @@ static int write_file(const char *dir, const char *name, const void *data, size_
         return r;
 }
 
+static bool has_suffix(const char *s, const char *suffix) {
+        size_t n = strlen(s), k = strlen(suffix);
+        return n >= k && strcmp(s + n - k, suffix) == 0;
+}
+
+static bool has_prefix(const char *s, const char *prefix) {
+        return strncmp(s, prefix, strlen(prefix)) == 0;
+}
+
+/* The .npy file for an attachment named *.npy: a whole .npy file is written as it is; a
+ * raw array (its dtype and shape in the attachment) gets a .npy 1.0 header in front. Sets
+ * *ret (malloc'd, or NULL when the attachment is written as it is). Returns 0, -EBADMSG
+ * when it is neither, or -ENOMEM. */
+static int npy_file(const cJSON *meta, const rsd_attachment *a, char **ret, size_t *ret_len) {
+        static const char magic[6] = "\x93NUMPY";
+        *ret = NULL;
+        if (a->nbytes >= sizeof(magic) && memcmp(a->data, magic, sizeof(magic)) == 0)
+                return 0;
+        const char *dtype = json_str(meta, "dtype");
+        const cJSON *shape = cJSON_GetObjectItemCaseSensitive(meta, "shape"), *d;
+        size_t esize = rsd_dtype_size(dtype);
+        if (!esize || !cJSON_IsArray(shape) || cJSON_GetArraySize(shape) < 1 || cJSON_GetArraySize(shape) > 4)
+                return -EBADMSG;
+        char dims[128] = "";
+        size_t len = 0;
+        uint64_t count = 1;
+        cJSON_ArrayForEach(d, shape) {
+                if (!cJSON_IsNumber(d) || d->valuedouble < 0 || d->valuedouble > 1e9 ||
+                    d->valuedouble != floor(d->valuedouble))
+                        return -EBADMSG;
+                count *= (uint64_t)d->valuedouble;
+                len += (size_t)snprintf(dims + len, sizeof(dims) - len, "%s%.0f", len ? ", " : "", d->valuedouble);
+        }
+        if (count * esize != a->nbytes)
+                return -EBADMSG;
+        char dict[256];
+        int k = snprintf(dict, sizeof(dict), "{'descr': '%s', 'fortran_order': False, 'shape': (%s%s), }", dtype, dims,
+                         cJSON_GetArraySize(shape) == 1 ? "," : "");
+        if (k < 0 || (size_t)k >= sizeof(dict))
+                return -EBADMSG;
+        /* magic, version 1.0, uint16 header length, the dict padded with spaces and '\n' so
+         * that the data starts at a multiple of 64. */
+        size_t hlen = (size_t)k + 1, total = 10 + hlen;
+        hlen += (64 - total % 64) % 64;
+        char *buf = malloc(10 + hlen + a->nbytes);
+        if (!buf)
+                return -ENOMEM;
+        memcpy(buf, magic, sizeof(magic));
+        buf[6] = 1;
+        buf[7] = 0;
+        buf[8] = (char)(hlen & 0xff);
+        buf[9] = (char)(hlen >> 8);
+        memset(buf + 10, ' ', hlen);
+        memcpy(buf + 10, dict, (size_t)k);
+        buf[10 + hlen - 1] = '\n';
+        memcpy(buf + 10 + hlen, a->data, a->nbytes);
+        *ret = buf;
+        *ret_len = 10 + hlen + a->nbytes;
+        return 0;
+}
+
 int verb_scene_export(_unused_ int argc, char **argv) {
         int64_t id;
         int r = get_id_arg("scene export", argv[0], &id);
@@ -466,6 +1194,8 @@ int verb_scene_export(_unused_ int argc, char **argv) {
         const char *dir = argv[1];
         if (!*dir)
                 return usage_error("scene export", "DIR must not be empty");
+        if (arg_no_noise && arg_noise_png)
+                return usage_error("scene export", "--noise-png writes noise files, which --no-noise leaves out");
 
         rpc_client *c = NULL;
         rpc_msg *m = NULL;
@@ -481,7 +1211,7 @@ int verb_scene_export(_unused_ int argc, char **argv) {
         snprintf(title, sizeof(title), "export %" PRId64, id);
         progress_init(&p, progress_mode_pick(arg_progress, false), title, "frames");
 
-        int64_t start = 0, total = -1, frames = 0, files = 0;
+        int64_t start = 0, total = -1, frames = 0, files = 0, gt_files = 0, noise_files = 0;
         uint64_t bytes = 0;
         bool dirs_made = false;
         for (;;) {
@@ -490,6 +1220,11 @@ int verb_scene_export(_unused_ int argc, char **argv) {
                         goto oom;
                 cJSON_AddNumberToObject(params, "start", (double)start);
                 cJSON_AddNumberToObject(params, "count", EXPORT_PAGE);
+                /* Only when not the default, which an older rsdd understands too. */
+                if (arg_no_noise)
+                        cJSON_AddFalseToObject(params, "noise");
+                if (arg_noise_png)
+                        cJSON_AddTrueToObject(params, "noise_png");
                 r = rpc_call(c, "scene.export", params, &m);
                 if (r != 0) {
                         progress_clear(&p);
@@ -559,13 +1294,38 @@ int verb_scene_export(_unused_ int argc, char **argv) {
                                 r = EXIT_CONNECT;
                                 goto finish;
                         }
-                        if (write_file(dir, name, m->atts[i].data, m->atts[i].nbytes) < 0) {
+                        const void *data = m->atts[i].data;
+                        size_t len = m->atts[i].nbytes;
+                        char *npy = NULL;
+                        if (has_suffix(name, ".npy")) {
+                                int k = npy_file(a, &m->atts[i], &npy, &len);
+                                if (k == -ENOMEM)
+                                        goto oom;
+                                if (k < 0) {
+                                        progress_clear(&p);
+                                        char *e = str_escape(name);
+                                        fprintf(stderr, "rsdctl: protocol error: attachment \"%s\" is neither a .npy file "
+                                                        "nor an array with dtype and shape\n", e ? e : "");
+                                        free(e);
+                                        r = EXIT_CONNECT;
+                                        goto finish;
+                                }
+                                if (npy)
+                                        data = npy;
+                        }
+                        int k = write_file(dir, name, data, len);
+                        free(npy);
+                        if (k < 0) {
                                 progress_clear(&p);
                                 r = EXIT_DAEMON;
                                 goto finish;
                         }
-                        bytes += m->atts[i].nbytes;
+                        bytes += len;
                         files++;
+                        if (has_prefix(name, "dropout/") || has_prefix(name, "residual/") || has_prefix(name, "noise/"))
+                                noise_files++;
+                        else if (!strchr(name, '/'))
+                                gt_files++;
                         i++;
                 }
                 if (got_signal) {
@@ -591,15 +1351,23 @@ int verb_scene_export(_unused_ int argc, char **argv) {
                         goto oom;
                 cJSON_AddStringToObject(o, "dir", dir);
                 cJSON_AddNumberToObject(o, "frames", (double)frames);
+                cJSON_AddNumberToObject(o, "files", (double)files);
                 cJSON_AddNumberToObject(o, "bytes", (double)bytes);
                 print_json(o);
                 cJSON_Delete(o);
         } else {
                 char b[32];
                 char *e = str_escape(dir);
-                printf("Exported %" PRId64 " frame%s of scene %" PRId64 " to %s: %" PRId64 " files, %" PRIu64
+                char extra[160] = "";
+                if (gt_files > 0 && noise_files > 0)
+                        snprintf(extra, sizeof(extra), " (%" PRId64 " of the consolidation, %" PRId64 " of noise)",
+                                 gt_files, noise_files);
+                else if (gt_files > 0)
+                        snprintf(extra, sizeof(extra), " (%" PRId64 " of the consolidation)", gt_files);
+                printf("Exported %" PRId64 " frame%s of scene %" PRId64 " to %s: %" PRId64 " files%s, %" PRIu64
                        " bytes (%s).\n",
-                       frames, frames == 1 ? "" : "s", id, e ? e : dir, files, bytes, fmt_size(bytes, b, sizeof(b)));
+                       frames, frames == 1 ? "" : "s", id, e ? e : dir, files, extra, bytes,
+                       fmt_size(bytes, b, sizeof(b)));
                 free(e);
         }
         r = EXIT_OK;

@@ -165,6 +165,22 @@ char *fmt_clock(double s, char *buf, size_t n) {
         return buf;
 }
 
+char *fmt_percent(double fraction, int digits, char *buf, size_t n) {
+        if (!isfinite(fraction)) {
+                snprintf(buf, n, "-");
+                return buf;
+        }
+        double pct = fraction * 100.0;
+        for (;; digits++) {
+                snprintf(buf, n, "%.*f%%", digits, pct);
+                double shown = strtod(buf, NULL);
+                bool misleading = (shown == 0.0 && pct != 0.0) || (shown == 100.0 && pct < 100.0) ||
+                                  (shown == 100.0 && pct > 100.0);
+                if (!misleading || digits >= 4)
+                        return buf;
+        }
+}
+
 double parse_iso8601(const char *iso) {
         if (!iso)
                 return -1;
@@ -339,6 +355,14 @@ int table_add_double(table *t, double v) {
         return 0;
 }
 
+int table_add_percent(table *t, double fraction) {
+        cell *c = new_cell(t, TABLE_PERCENT);
+        if (!c)
+                return -ENOMEM;
+        c->d = fraction;
+        return 0;
+}
+
 int table_add_bool(table *t, bool v) {
         cell *c = new_cell(t, TABLE_BOOL);
         if (!c)
@@ -378,6 +402,10 @@ int table_add_json(table *t, table_cell_type type, const cJSON *v) {
                 if (cJSON_IsNumber(v))
                         return table_add_double(t, v->valuedouble);
                 break;
+        case TABLE_PERCENT:
+                if (cJSON_IsNumber(v))
+                        return table_add_percent(t, v->valuedouble);
+                break;
         case TABLE_BOOL:
                 if (cJSON_IsBool(v))
                         return table_add_bool(t, cJSON_IsTrue(v));
@@ -409,6 +437,9 @@ static char *render(const table *t, const cell *c, size_t column) {
         case TABLE_DOUBLE:
                 snprintf(b, sizeof(b), "%.*f", t->precision[column], c->d);
                 break;
+        case TABLE_PERCENT:
+                fmt_percent(c->d, t->precision[column], b, sizeof(b));
+                break;
         case TABLE_BOOL:
                 snprintf(b, sizeof(b), "%s", c->b ? "yes" : "no");
                 break;
@@ -424,7 +455,7 @@ static char *render(const table *t, const cell *c, size_t column) {
 }
 
 static bool right_aligned(table_cell_type type) {
-        return type == TABLE_INT || type == TABLE_DOUBLE || type == TABLE_SIZE;
+        return type == TABLE_INT || type == TABLE_DOUBLE || type == TABLE_SIZE || type == TABLE_PERCENT;
 }
 
 int table_print(const table *t, FILE *f, bool legend) {

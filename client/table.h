@@ -17,6 +17,7 @@ typedef enum table_cell_type {
         TABLE_BOOL,        /* "yes" / "no" */
         TABLE_SIZE,        /* bytes, shown as "12.3M" (IEC) */
         TABLE_TIMESTAMP,   /* ISO 8601 UTC string, shown in local time */
+        TABLE_PERCENT,     /* a fraction (0.997), right-aligned as "99.7%", the column's precision */
         _TABLE_CELL_TYPE_MAX,
         _TABLE_CELL_TYPE_INVALID = -EINVAL,
 } table_cell_type;
@@ -37,6 +38,7 @@ int table_add_double(table *t, double v);
 int table_add_bool(table *t, bool v);
 int table_add_size(table *t, uint64_t v);
 int table_add_timestamp(table *t, const char *iso);
+int table_add_percent(table *t, double fraction);
 /* A cell of the given type from a JSON value; a missing, null or mistyped value is empty. */
 int table_add_json(table *t, table_cell_type type, const cJSON *v);
 
@@ -48,6 +50,9 @@ int table_print(const table *t, FILE *f, bool legend);
 char *fmt_size(uint64_t bytes, char *buf, size_t n);           /* "12.3M" */
 char *fmt_duration(double seconds, char *buf, size_t n);       /* "1h 2min 3s", "6.3s" */
 char *fmt_clock(double seconds, char *buf, size_t n);          /* "1:02:03", "0:06" */
+/* A fraction as a percentage with digits decimals ("99.7%"), more when that would round a
+ * value that is not exactly 0 or 1 to "0.0%" or "100.0%". */
+char *fmt_percent(double fraction, int digits, char *buf, size_t n);
 /* ISO 8601 UTC → local "2026-12-12 23:20:01" (+".002" with ms, +" UTC" with zone);
  * an unparsable string is returned escaped as it is. */
 char *fmt_timestamp(const char *iso, bool ms, bool zone, char *buf, size_t n);

@@ -29,6 +29,7 @@ typedef struct rsd_options {
 } rsd_options;
 
 typedef struct rsd_recorder rsd_recorder;
+typedef struct rsd_jobs rsd_jobs;
 
 typedef struct rsd_daemon {
         uv_loop_t *loop;
@@ -38,6 +39,7 @@ typedef struct rsd_daemon {
         rsd_camera *camera;          /* NULL when no source exists */
         int64_t camera_db_id;        /* cameras.id once known, else 0 */
         rsd_recorder *recorder;      /* the recording in progress, or NULL */
+        rsd_jobs *jobs;              /* background jobs (import, processing) */
         double started_wall;
         uint64_t started_usec;
         bool stopping;

@@ -13,8 +13,10 @@
 #include "common/log.h"
 #include "common/util.h"
 #include "daemon/daemon.h"
+#include "daemon/jobs/jobs.h"
 #include "daemon/notify.h"
 #include "daemon/rpc.h"
+#include "daemon/scene/process.h"
 #include "daemon/scene/recorder.h"
 
 typedef struct rsd_main {
@@ -333,6 +335,8 @@ static void shutdown_daemon(rsd_main *m, const char *why) {
         d->server = NULL;
         rsd_camera_destroy(d->camera);
         d->camera = NULL;
+        rsd_jobs_free(d->jobs);   /* a running job is stopped and marked failed */
+        d->jobs = NULL;
         uv_close((uv_handle_t *)&m->sigterm, on_handle_closed);
         uv_close((uv_handle_t *)&m->sigint, on_handle_closed);
         if (m->watchdog_on)
@@ -414,6 +418,13 @@ int main(int argc, char **argv) {
         else if (k < 0)
                 log_warning_errno(k, "cannot check for interrupted scenes: %m, ignoring");
 
+        static const rsd_job_kind job_kinds[] = {
+                {"import", rsd_import_run},
+                {"process", rsd_process_run},
+        };
+        if (rsd_jobs_new(d, job_kinds, RSD_ARRAY_SIZE(job_kinds), &d->jobs) < 0)
+                goto out;
+
         if (camera_open(d) < 0)
                 goto out;
 
@@ -447,6 +458,7 @@ out:
                 if (d->server)
                         rsd_server_close(d->server);
                 rsd_camera_destroy(d->camera);
+                rsd_jobs_free(d->jobs);
                 uv_run(d->loop, UV_RUN_DEFAULT);
         }
         rsd_store_close(d->store);

@@ -1,17 +1,20 @@
 subdir('device')
+subdir('consolidate')
+subdir('import')
 
 # Everything of rsdd but main(), so unit tests link the same code.
 rsdd_lib = static_library('rsdd-core',
   'daemon.c', 'server.c', 'rpc.c', 'notify.c',
   'store/store.c',
-  'scene/recorder.c',
+  'scene/recorder.c', 'scene/process.c', 'scene/import.c', 'scene/render.c',
+  'jobs/jobs.c',
   'image/image.cpp',
-  device_sources,
+  device_sources, consolidate_sources, import_sources,
   schema_c,
   include_directories : inc,
-  dependencies : [rsd_common_dep, uv_dep, sqlite_dep, opencv_dep, m_dep, thread_dep])
+  dependencies : [rsd_common_dep, uv_dep, sqlite_dep, opencv_dep, m_dep, thread_dep, import_deps])
 rsdd_dep = declare_dependency(link_with : rsdd_lib, include_directories : inc,
-  dependencies : [rsd_common_dep, uv_dep, sqlite_dep, m_dep, thread_dep])
+  dependencies : [rsd_common_dep, uv_dep, sqlite_dep, m_dep, thread_dep, import_deps])
 
 rsdd = executable('rsdd', 'main.c',
   dependencies : [rsdd_dep, usb_dep],

@@ -5,14 +5,20 @@
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
+#include <unistd.h>
 
 #include "common/log.h"
 #include "common/util.h"
+#include "daemon/consolidate/consolidate.h"
 #include "daemon/image/image.h"
+#include "daemon/import/npy.h"
+#include "daemon/jobs/jobs.h"
+#include "daemon/scene/process.h"
 #include "daemon/scene/recorder.h"
+#include "daemon/scene/render.h"
 #include "proto/errors.h"
 
-#define MAX_PARAMS 8
+#define MAX_PARAMS 10
 #define EXPORT_MAX_COUNT 64
 #define EXPORT_PAGE_BYTES (32u << 20)   /* a page stops growing past this many bytes */
 #define MAX_MODES 64
@@ -56,6 +62,18 @@ static int param_str(rsd_reply *r, const cJSON *params, const char *name, size_t
                 return rsd_reply_error(r, RSD_RPC_INVALID_PARAMS, "parameter \"%s\" is longer than %zu bytes",
                                        name, max_len);
         *out = v->valuestring;
+        return 0;
+}
+
+static int param_bool(rsd_reply *r, const cJSON *params, const char *name, bool def, bool *out) {
+        const cJSON *v = params ? cJSON_GetObjectItemCaseSensitive(params, name) : NULL;
+        if (!v || cJSON_IsNull(v)) {
+                *out = def;
+                return 0;
+        }
+        if (!cJSON_IsBool(v))
+                return rsd_reply_error(r, RSD_RPC_INVALID_PARAMS, "parameter \"%s\" must be true or false", name);
+        *out = cJSON_IsTrue(v);
         return 0;
 }
 
@@ -136,8 +154,8 @@ static int m_daemon_status(rsd_daemon *d, rsd_client *c, const cJSON *params, rs
                 return storage_error(d, r, k, "cannot count scenes");
         cJSON_AddItemToObject(o, "scenes", counts);
         cJSON *jobs = cJSON_AddObjectToObject(o, "jobs");
-        cJSON_AddNumberToObject(jobs, "running", d->recorder ? 1 : 0);
-        cJSON_AddNumberToObject(jobs, "queued", 0);
+        cJSON_AddNumberToObject(jobs, "running", d->jobs ? rsd_jobs_running(d->jobs) : 0);
+        cJSON_AddNumberToObject(jobs, "queued", d->jobs ? rsd_jobs_queued(d->jobs) : 0);
         if (d->recorder) {
                 cJSON *rec = cJSON_AddObjectToObject(o, "recording");
                 cJSON_AddNumberToObject(rec, "scene_id", (double)rsd_recorder_scene_id(d->recorder));
@@ -324,7 +342,18 @@ static int m_scene_get(rsd_daemon *d, rsd_client *c, const cJSON *params, rsd_re
         int k = rsd_store_scene_json(d->store, id, true, &r->result);
         if (k == -ENOENT)
                 return rsd_reply_error(r, RSD_RPC_NOT_FOUND, "no scene %lld", (long long)id);
-        return k < 0 ? storage_error(d, r, k, "cannot read the scene") : 0;
+        cJSON *frames = NULL, *processing = NULL;
+        if (k == 0)
+                k = rsd_store_scene_processing_json(d->store, id, &processing);
+        if (k == 0)
+                k = rsd_store_scene_frames_json(d->store, id, &frames);
+        if (k < 0) {
+                cJSON_Delete(processing);
+                return storage_error(d, r, k, "cannot read the scene");
+        }
+        cJSON_AddItemToObject(r->result, "processing", processing);
+        cJSON_ReplaceItemInObjectCaseSensitive(r->result, "frames", frames);
+        return 0;
 }
 
 static int m_scene_delete(rsd_daemon *d, rsd_client *c, const cJSON *params, rsd_reply *r) {
@@ -371,11 +400,118 @@ static const char *str(const cJSON *o, const char *path1, const char *path2) {
         return cJSON_IsString(v) ? v->valuestring : "";
 }
 
+/* Attaches a PNG or NPY file built from data: the encoders allocate, the reply owns.
+ * Call the encoder first, then this: argument evaluation order is unspecified. */
+static void attach_file(rsd_reply *r, const char *name, int k, uint8_t *data, size_t len) {
+        if (k < 0 || !data)   /* a failed encoder allocated nothing; data may be an earlier, attached one */
+                return;
+        int64_t shape = (int64_t)len;
+        rsd_reply_attach(r, name, "|u1", strstr(name, ".png") ? "png" : NULL, 1, &shape, data, len);
+}
+
+static void attach_npy_f32(rsd_reply *r, const char *name, const float *v, int w, int h) {
+        void *npy = NULL;
+        size_t len = 0;
+        char err[RSD_NPY_ERR_MAX];
+        int k = rsd_npy_encode(RSD_NPY_F4, v, (size_t)h, (size_t)w, &npy, &len, err, sizeof(err));
+        attach_file(r, name, k, npy, len);
+}
+
+/* The consolidation's files for the first export page. */
+static size_t export_gt_files(rsd_reply *r, const rsd_scene_gt *g, double scale) {
+        size_t n = (size_t)g->width * g->height, before = r->n_atts, bytes = 0;
+        uint16_t *u16 = malloc(n * 2);
+        uint8_t *m8 = malloc(n), *png = NULL;
+        size_t len = 0;
+        if (u16 && m8) {
+                for (size_t i = 0; i < n; i++)
+                        u16[i] = (uint16_t)RSD_CLAMP(lround(g->proxy_gt[i] / scale), 0, 65535);
+                {
+                        int ke = rsd_png_encode_gray16(u16, g->width, g->height, 1, &png, &len);
+                        attach_file(r, "proxy_gt.png", ke, png, len);
+                }
+                attach_npy_f32(r, "proxy_gt.npy", g->proxy_gt, g->width, g->height);
+                for (size_t i = 0; i < n; i++)
+                        m8[i] = g->pixel_class[i] == 1 ? 255 : g->pixel_class[i] == 2 ? 128 : 0;
+                {
+                        int ke = rsd_png_encode_gray8(m8, g->width, g->height, 1, &png, &len);
+                        attach_file(r, "proxy_gt_mask.png", ke, png, len);
+                }
+                for (size_t i = 0; i < n; i++)
+                        u16[i] = (uint16_t)RSD_CLAMP(lround(g->median[i]), 0, 65535);
+                {
+                        int ke = rsd_png_encode_gray16(u16, g->width, g->height, 1, &png, &len);
+                        attach_file(r, "median.png", ke, png, len);
+                }
+                if (g->color_median_png) {
+                        uint8_t *copy = malloc(g->color_median_len);
+                        if (copy)
+                                memcpy(copy, g->color_median_png, g->color_median_len);
+                        attach_file(r, "color_median.png", copy ? 0 : -ENOMEM, copy, g->color_median_len);
+                }
+        }
+        free(u16);
+        free(m8);
+        for (size_t i = before; i < r->n_atts; i++)
+                bytes += r->atts[i].nbytes;
+        return bytes;
+}
+
+/* A frame's noise files: dropout/NNNNNN.png, residual/NNNNNN.npy, noise/NNNNNN.png. */
+static size_t export_noise_files(rsd_reply *r, const rsd_scene_gt *g, const void *depth_png, size_t depth_len,
+                                 int index, double scale, bool noise_png) {
+        int w, h, ch, bits;
+        void *raw = NULL;
+        size_t n = (size_t)g->width * g->height, before = r->n_atts, bytes = 0;
+        if (rsd_png_decode(depth_png, depth_len, &w, &h, &ch, &bits, &raw) < 0 || w != g->width || h != g->height ||
+            ch != 1) {
+                free(raw);
+                return 0;
+        }
+        float *res = malloc(n * 4), *scaled = malloc(n * 4);
+        uint8_t *drop = malloc(n), *png = NULL;
+        size_t len = 0;
+        rsd_consolidate_params p;
+        rsd_consolidate_params_init(&p);
+        char name[64];
+        if (res && scaled && drop &&
+            rsd_noise_compute(raw, g->proxy_gt, w, h, scale, &p, res, drop, scaled, NULL) == 0) {
+                for (size_t i = 0; i < n; i++)
+                        drop[i] = drop[i] ? 255 : 0;
+                snprintf(name, sizeof(name), "dropout/%06d.png", index);
+                {
+                        int ke = rsd_png_encode_gray8(drop, w, h, 1, &png, &len);
+                        attach_file(r, name, ke, png, len);
+                }
+                snprintf(name, sizeof(name), "residual/%06d.npy", index);
+                attach_npy_f32(r, name, res, w, h);
+                if (noise_png) {   /* the thesis's 8-bit form: lossy, about 78 mm a level */
+                        for (size_t i = 0; i < n; i++)
+                                drop[i] = (uint8_t)lround(RSD_CLAMP(scaled[i], 0.0f, 1.0f) * 255);
+                        snprintf(name, sizeof(name), "noise/%06d.png", index);
+                        {
+                        int ke = rsd_png_encode_gray8(drop, w, h, 1, &png, &len);
+                        attach_file(r, name, ke, png, len);
+                }
+                }
+        }
+        free(raw);
+        free(res);
+        free(scaled);
+        free(drop);
+        for (size_t i = before; i < r->n_atts; i++)
+                bytes += r->atts[i].nbytes;
+        return bytes;
+}
+
 static int m_scene_export(rsd_daemon *d, rsd_client *c, const cJSON *params, rsd_reply *r) {
         int64_t id, start, count;
+        bool want_noise, noise_png;
         if (get_scene_id(r, params, &id) < 0 ||
             param_int(r, params, "start", false, 0, 0, INT32_MAX, &start) < 0 ||
-            param_int(r, params, "count", false, 16, 1, EXPORT_MAX_COUNT, &count) < 0)
+            param_int(r, params, "count", false, 16, 1, EXPORT_MAX_COUNT, &count) < 0 ||
+            param_bool(r, params, "noise", true, &want_noise) < 0 ||
+            param_bool(r, params, "noise_png", false, &noise_png) < 0)
                 return r->error_code;
         cJSON *scene;
         if (load_scene(d, r, id, &scene) < 0)
@@ -406,16 +542,24 @@ static int m_scene_export(rsd_daemon *d, rsd_client *c, const cJSON *params, rsd
         cJSON_AddStringToObject(cj, "label", str(scene, "label", NULL));
         cJSON_AddNumberToObject(cj, "scene_id", (double)id);
         cJSON_AddNumberToObject(cj, "frames", total);
+        double scale = num(scene, "camera", "depth_scale");
         cJSON_Delete(scene);
         cJSON *frames = cJSON_AddArrayToObject(o, "frames");
         size_t bytes = 0;
+        rsd_scene_gt g;
+        bool processed = rsd_scene_gt_load(d->store, id, &g) == 0;
+        if (processed && start == 0)
+                bytes += export_gt_files(r, &g, scale);
         for (int64_t i = start; i < start + count && i < total && bytes < EXPORT_PAGE_BYTES; i++) {
                 rsd_frame_blobs b;
                 int k = rsd_store_frame_get(d->store, id, (int)i, &b);
                 if (k == -ENOENT)
                         continue;   /* a failed recording can have gaps */
-                if (k < 0)
+                if (k < 0) {
+                        if (processed)
+                                rsd_scene_gt_free(&g);
                         return storage_error(d, r, k, "cannot read a frame");
+                }
                 cJSON *f = cJSON_CreateObject();
                 cJSON_AddNumberToObject(f, "index", b.index);
                 cJSON_AddNumberToObject(f, "timestamp_ms", b.timestamp_ms);
@@ -423,6 +567,7 @@ static int m_scene_export(rsd_daemon *d, rsd_client *c, const cJSON *params, rsd
                 char name[64];
                 snprintf(name, sizeof(name), "depth/%06d.png", b.index);
                 int64_t shape = (int64_t)b.depth_len;
+                size_t depth_att = r->n_atts;
                 bytes += b.depth_len + b.color_len;
                 if (rsd_reply_attach(r, name, "|u1", "png", 1, &shape, b.depth_png, b.depth_len) < 0)
                         b.color_png = (free(b.color_png), NULL);
@@ -431,7 +576,13 @@ static int m_scene_export(rsd_daemon *d, rsd_client *c, const cJSON *params, rsd
                         shape = (int64_t)b.color_len;
                         rsd_reply_attach(r, name, "|u1", "png", 1, &shape, b.color_png, b.color_len);
                 }
+                /* depth_png now belongs to the reply, which lives until the reply is sent */
+                if (processed && want_noise && r->n_atts > depth_att)
+                        bytes += export_noise_files(r, &g, r->atts[depth_att].data, b.depth_len, b.index, scale,
+                                                    noise_png);
         }
+        if (processed)
+                rsd_scene_gt_free(&g);
         return 0;
 }
 
@@ -476,7 +627,7 @@ static int m_scene_frame(rsd_daemon *d, rsd_client *c, const cJSON *params, rsd_
 
 static int m_events_subscribe(rsd_daemon *d, rsd_client *c, const cJSON *params, rsd_reply *r) {
         static const struct { const char *name; unsigned bit; } topics[] = {
-                {"scene", RSD_TOPIC_SCENE}, {"camera", RSD_TOPIC_CAMERA},
+                {"scene", RSD_TOPIC_SCENE}, {"camera", RSD_TOPIC_CAMERA}, {"job", RSD_TOPIC_JOB},
         };
         const cJSON *t = params ? cJSON_GetObjectItemCaseSensitive(params, "topics") : NULL;
         unsigned mask = 0;
@@ -494,7 +645,7 @@ static int m_events_subscribe(rsd_daemon *d, rsd_client *c, const cJSON *params,
                                         bit = topics[i].bit;
                         if (!bit)
                                 return rsd_reply_error(r, RSD_RPC_INVALID_PARAMS,
-                                                       "unknown topic in \"topics\" (known: scene, camera)");
+                                                       "unknown topic in \"topics\" (known: scene, camera, job)");
                         mask |= bit;
                 }
         }
@@ -510,6 +661,316 @@ static int m_events_subscribe(rsd_daemon *d, rsd_client *c, const cJSON *params,
         return 0;
 }
 
+/* ---- consolidation, import, jobs ---- */
+
+static int param_real(rsd_reply *r, const cJSON *params, const char *name, double min, double max, cJSON *copy_to) {
+        const cJSON *v = params ? cJSON_GetObjectItemCaseSensitive(params, name) : NULL;
+        if (!v || cJSON_IsNull(v))
+                return 0;
+        if (!cJSON_IsNumber(v) || !(v->valuedouble >= min && v->valuedouble <= max))
+                return rsd_reply_error(r, RSD_RPC_INVALID_PARAMS, "parameter \"%s\" must be a number from %g to %g",
+                                       name, min, max);
+        cJSON_AddNumberToObject(copy_to, name, v->valuedouble);
+        return 0;
+}
+
+static int no_jobs(rsd_daemon *d, rsd_reply *r) {
+        if (d->stopping)
+                return rsd_reply_error(r, RSD_RPC_SHUTTING_DOWN, "rsdd is stopping");
+        if (!d->jobs)
+                return rsd_reply_error(r, RSD_RPC_INTERNAL_ERROR, "background jobs are not available");
+        return 0;
+}
+
+static int submitted(rsd_daemon *d, rsd_reply *r, int k, int64_t job_id) {
+        if (k == -ENOBUFS)
+                return rsd_reply_error(r, RSD_RPC_BUSY, "too many jobs are queued");
+        if (k < 0)
+                return storage_error(d, r, k, "cannot queue the job");
+        r->result = cJSON_CreateObject();
+        cJSON_AddNumberToObject(r->result, "job_id", (double)job_id);
+        cJSON_AddStringToObject(r->result, "state", "queued");
+        return 0;
+}
+
+static int m_scene_import(rsd_daemon *d, rsd_client *c, const cJSON *params, rsd_reply *r) {
+        const char *path, *label, *format;
+        if (param_str(r, params, "path", 4000, &path) < 0 || param_str(r, params, "label", 200, &label) < 0 ||
+            param_str(r, params, "format", 16, &format) < 0 || no_jobs(d, r) < 0)
+                return r->error_code;
+        if (!path)
+                return rsd_reply_error(r, RSD_RPC_INVALID_PARAMS, "missing parameter \"path\"");
+        if (path[0] != '/')
+                return rsd_reply_error(r, RSD_RPC_INVALID_PARAMS, "parameter \"path\" must be absolute (rsdd has "
+                                       "its own working directory)");
+        if (format && strcmp(format, "auto") && strcmp(format, "export") && strcmp(format, "thesis") &&
+            strcmp(format, "bag"))
+                return rsd_reply_error(r, RSD_RPC_INVALID_PARAMS, "parameter \"format\" must be auto, export, "
+                                       "thesis or bag");
+        if (access(path, F_OK) < 0)
+                return rsd_reply_error(r, RSD_RPC_NOT_FOUND, "%s: %s (as seen by rsdd)", path, strerror(errno));
+        cJSON *p = cJSON_CreateObject();
+        cJSON_AddStringToObject(p, "path", path);
+        cJSON_AddStringToObject(p, "label", label ? label : "");
+        cJSON_AddStringToObject(p, "format", format ? format : "auto");
+        int64_t id = 0;
+        int k = rsd_jobs_submit(d->jobs, "import", p, 0, &id);
+        return submitted(d, r, k, id);
+}
+
+static int m_scene_process(rsd_daemon *d, rsd_client *c, const cJSON *params, rsd_reply *r) {
+        int64_t id = 0, max_frames = 0, min_kept = -1, close_d = -1;
+        bool all = false;
+        cJSON *p = cJSON_CreateObject();
+        if (param_int(r, params, "id", false, 0, 1, INT64_C(1) << 53, &id) < 0 ||
+            param_bool(r, params, "all", false, &all) < 0 ||
+            param_int(r, params, "max_frames", false, 0, 1, 100000, &max_frames) < 0 ||
+            param_int(r, params, "min_kept", false, -1, 0, 100000, &min_kept) < 0 ||
+            param_int(r, params, "close_diameter", false, -1, 0, 101, &close_d) < 0 ||
+            param_real(r, params, "motion_threshold", 0, 255, p) < 0 ||
+            param_real(r, params, "motion_max_fraction", 0, 1, p) < 0 || no_jobs(d, r) < 0) {
+                cJSON_Delete(p);
+                return r->error_code;
+        }
+        if (!id == !all) {
+                cJSON_Delete(p);
+                return rsd_reply_error(r, RSD_RPC_INVALID_PARAMS, "give either \"id\" or \"all\": true");
+        }
+        if (max_frames)
+                cJSON_AddNumberToObject(p, "max_frames", (double)max_frames);
+        if (min_kept >= 0)
+                cJSON_AddNumberToObject(p, "min_kept", (double)min_kept);
+        if (close_d >= 0)
+                cJSON_AddNumberToObject(p, "close_diameter", (double)close_d);
+        cJSON *ids = cJSON_AddArrayToObject(p, "scenes");
+        if (id) {
+                char state[32];
+                int k = rsd_store_scene_state(d->store, id, state, sizeof(state));
+                if (k == -ENOENT) {
+                        cJSON_Delete(p);
+                        return rsd_reply_error(r, RSD_RPC_NOT_FOUND, "no scene %lld", (long long)id);
+                }
+                if (k < 0) {
+                        cJSON_Delete(p);
+                        return storage_error(d, r, k, "cannot read the scene");
+                }
+                if (strcmp(state, "complete") != 0 && strcmp(state, "rejected") != 0) {
+                        cJSON_Delete(p);
+                        return rsd_reply_error(r, RSD_RPC_INVALID_STATE, "scene %lld is %s; only complete or "
+                                               "rejected scenes can be processed", (long long)id, state);
+                }
+                cJSON_AddItemToArray(ids, cJSON_CreateNumber((double)id));
+        } else {
+                cJSON *list;
+                for (int pass = 0; pass < 2; pass++) {
+                        int k = rsd_store_scene_list_json(d->store, NULL, pass ? "rejected" : "complete", 10000, 0, &list);
+                        if (k < 0) {
+                                cJSON_Delete(p);
+                                return storage_error(d, r, k, "cannot list scenes");
+                        }
+                        const cJSON *e;
+                        cJSON_ArrayForEach(e, cJSON_GetObjectItem(list, "scenes"))
+                                cJSON_AddItemToArray(ids, cJSON_CreateNumber(cJSON_GetObjectItem(e, "id")->valuedouble));
+                        cJSON_Delete(list);
+                }
+                if (cJSON_GetArraySize(ids) == 0) {
+                        cJSON_Delete(p);
+                        return rsd_reply_error(r, RSD_RPC_NOT_FOUND, "no complete or rejected scene to process");
+                }
+        }
+        cJSON *ids_copy = cJSON_Duplicate(ids, 1);
+        int64_t job = 0;
+        int k = rsd_jobs_submit(d->jobs, "process", p, id, &job);
+        if (submitted(d, r, k, job) < 0) {
+                cJSON_Delete(ids_copy);
+                return r->error_code;
+        }
+        cJSON_AddItemToObject(r->result, "scenes", ids_copy);
+        return 0;
+}
+
+static int load_gt(rsd_daemon *d, rsd_reply *r, int64_t id, rsd_scene_gt *g) {
+        char state[32];
+        int k = rsd_store_scene_state(d->store, id, state, sizeof(state));
+        if (k == -ENOENT)
+                return rsd_reply_error(r, RSD_RPC_NOT_FOUND, "no scene %lld", (long long)id);
+        if (k == 0)
+                k = rsd_scene_gt_load(d->store, id, g);
+        if (k == -ENOENT)
+                return rsd_reply_error(r, RSD_RPC_INVALID_STATE, "scene %lld is not processed (scene.process)",
+                                       (long long)id);
+        return k < 0 ? storage_error(d, r, k, "cannot read the scene's ground truth") : 0;
+}
+
+/* Attaches a copy of an array. */
+static int attach_copy(rsd_reply *r, const char *name, const char *dtype, int ndim, const int64_t *shape,
+                       const void *data, size_t nbytes) {
+        void *p = malloc(nbytes ? nbytes : 1);
+        if (!p)
+                return rsd_reply_error(r, RSD_RPC_INTERNAL_ERROR, "out of memory");
+        memcpy(p, data, nbytes);
+        return rsd_reply_attach(r, name, dtype, NULL, ndim, shape, p, nbytes);
+}
+
+static int m_scene_gt(rsd_daemon *d, rsd_client *c, const cJSON *params, rsd_reply *r) {
+        int64_t id;
+        rsd_scene_gt g;
+        if (get_scene_id(r, params, &id) < 0 || load_gt(d, r, id, &g) < 0)
+                return r->error_code;
+        size_t n = (size_t)g.width * g.height;
+        int64_t s2[2] = {g.height, g.width}, s3[3] = {g.height, g.width, 3};
+        cJSON *scene = NULL;
+        rsd_store_scene_json(d->store, id, true, &scene);
+        r->result = cJSON_CreateObject();
+        cJSON_AddNumberToObject(r->result, "scene_id", (double)id);
+        cJSON_AddNumberToObject(r->result, "width", g.width);
+        cJSON_AddNumberToObject(r->result, "height", g.height);
+        cJSON_AddNumberToObject(r->result, "depth_scale", num(scene, "camera", "depth_scale"));
+        cJSON_Delete(scene);
+        attach_copy(r, "proxy_gt", "<f4", 2, s2, g.proxy_gt, n * 4);
+        attach_copy(r, "median", "<f4", 2, s2, g.median, n * 4);
+        attach_copy(r, "valid_count", "<u2", 2, s2, g.valid_count, n * 2);
+        attach_copy(r, "pixel_class", "|u1", 2, s2, g.pixel_class, n);
+        int w, h, ch, bits;
+        void *px = NULL;
+        if (g.color_median_png && rsd_png_decode(g.color_median_png, g.color_median_len, &w, &h, &ch, &bits, &px) == 0 &&
+            w == g.width && h == g.height && ch == 3)
+                rsd_reply_attach(r, "color_median", "|u1", NULL, 3, s3, px, n * 3);
+        else
+                free(px);
+        float *truth;
+        if (rsd_scene_truth_load(d->store, id, &w, &h, &truth) == 0) {
+                if (w == g.width && h == g.height)
+                        rsd_reply_attach(r, "truth", "<f4", NULL, 2, s2, truth, n * 4);
+                else
+                        free(truth);
+        }
+        rsd_scene_gt_free(&g);
+        return r->error_code;
+}
+
+static int m_scene_noise(rsd_daemon *d, rsd_client *c, const cJSON *params, rsd_reply *r) {
+        int64_t id, index;
+        rsd_scene_gt g;
+        if (get_scene_id(r, params, &id) < 0 || param_int(r, params, "index", true, 0, 0, INT32_MAX, &index) < 0 ||
+            load_gt(d, r, id, &g) < 0)
+                return r->error_code;
+        size_t n = (size_t)g.width * g.height;
+        uint16_t *raw = NULL;
+        uint8_t *color = NULL;
+        cJSON *scene = NULL;
+        int k = rsd_scene_frame_decode(d->store, id, (int)index, g.width, g.height, &raw, &color);
+        free(color);
+        if (k == -ENOENT) {
+                rsd_scene_gt_free(&g);
+                return rsd_reply_error(r, RSD_RPC_NOT_FOUND, "no frame %lld in scene %lld", (long long)index, (long long)id);
+        }
+        if (k < 0) {
+                rsd_scene_gt_free(&g);
+                return rsd_reply_error(r, RSD_RPC_INTERNAL_ERROR, "frame %lld cannot be read", (long long)index);
+        }
+        rsd_store_scene_json(d->store, id, true, &scene);
+        double scale = num(scene, "camera", "depth_scale");
+        cJSON_Delete(scene);
+        rsd_consolidate_params p;
+        rsd_consolidate_params_init(&p);
+        float *res = malloc(n * 4), *scaled = malloc(n * 4);
+        uint8_t *drop = malloc(n);
+        rsd_noise_stats st;
+        if (!res || !scaled || !drop || rsd_noise_compute(raw, g.proxy_gt, g.width, g.height, scale, &p, res, drop,
+                                                          scaled, &st) < 0) {
+                free(res), free(scaled), free(drop), free(raw);
+                rsd_scene_gt_free(&g);
+                return rsd_reply_error(r, RSD_RPC_INTERNAL_ERROR, "cannot compute the noise of frame %lld", (long long)index);
+        }
+        free(raw);
+        cJSON *frames = NULL;
+        bool rejected = false;
+        if (rsd_store_scene_frames_json(d->store, id, &frames) == 0) {
+                const cJSON *f = cJSON_GetArrayItem(frames, (int)index);
+                rejected = cJSON_IsTrue(cJSON_GetObjectItem(f, "rejected"));
+        }
+        cJSON_Delete(frames);
+        int64_t s2[2] = {g.height, g.width};
+        r->result = cJSON_CreateObject();
+        cJSON_AddNumberToObject(r->result, "scene_id", (double)id);
+        cJSON_AddNumberToObject(r->result, "index", (double)index);
+        cJSON_AddBoolToObject(r->result, "rejected", rejected);
+        cJSON_AddNumberToObject(r->result, "mean_m", st.mean_m);
+        cJSON_AddNumberToObject(r->result, "rms_m", st.rms_m);
+        rsd_reply_attach(r, "residual", "<f4", NULL, 2, s2, res, n * 4);
+        rsd_reply_attach(r, "dropout", "|u1", NULL, 2, s2, drop, n);
+        rsd_reply_attach(r, "scaled", "<f4", NULL, 2, s2, scaled, n * 4);
+        rsd_scene_gt_free(&g);
+        return 0;
+}
+
+static int m_scene_render(rsd_daemon *d, rsd_client *c, const cJSON *params, rsd_reply *r) {
+        int64_t id, index;
+        rsd_scene_gt g;
+        if (get_scene_id(r, params, &id) < 0 || param_int(r, params, "index", false, -1, 0, INT32_MAX, &index) < 0 ||
+            load_gt(d, r, id, &g) < 0)
+                return r->error_code;
+        rsd_scene_gt_free(&g);
+        rsd_scene_render_out out = {0};
+        int k = rsd_scene_render(d->store, id, (int)index, &out);
+        if (k == -ENOENT)
+                return rsd_reply_error(r, RSD_RPC_NOT_FOUND, "no frame %lld in scene %lld", (long long)index, (long long)id);
+        if (k < 0)
+                return rsd_reply_error(r, RSD_RPC_INTERNAL_ERROR, "cannot render scene %lld: %s", (long long)id, strerror(-k));
+        r->result = cJSON_CreateObject();
+        cJSON_AddNumberToObject(r->result, "scene_id", (double)id);
+        cJSON_AddNumberToObject(r->result, "index", out.index);
+        cJSON_AddNumberToObject(r->result, "width", out.width);
+        cJSON_AddNumberToObject(r->result, "height", out.height);
+        int64_t shape = (int64_t)out.len;
+        rsd_reply_attach(r, "render.png", "|u1", "png", 1, &shape, out.png, out.len);
+        return 0;
+}
+
+static const char *const job_states[] = {"queued", "running", "done", "failed", "cancelled"};
+
+static int m_job_list(rsd_daemon *d, rsd_client *c, const cJSON *params, rsd_reply *r) {
+        const char *state;
+        int64_t limit;
+        if (param_str(r, params, "state", 16, &state) < 0 || param_int(r, params, "limit", false, 100, 1, 10000, &limit) < 0 ||
+            no_jobs(d, r) < 0)
+                return r->error_code;
+        bool ok = !state;
+        for (size_t i = 0; state && i < RSD_ARRAY_SIZE(job_states); i++)
+                ok |= strcmp(state, job_states[i]) == 0;
+        if (!ok)
+                return rsd_reply_error(r, RSD_RPC_INVALID_PARAMS, "parameter \"state\" must be queued, running, done, "
+                                       "failed or cancelled");
+        int k = rsd_jobs_list_json(d->jobs, state, (int)limit, &r->result);
+        return k < 0 ? storage_error(d, r, k, "cannot list jobs") : 0;
+}
+
+static int m_job_get(rsd_daemon *d, rsd_client *c, const cJSON *params, rsd_reply *r) {
+        int64_t id;
+        if (param_int(r, params, "id", true, 0, 1, INT64_C(1) << 53, &id) < 0 || no_jobs(d, r) < 0)
+                return r->error_code;
+        int k = rsd_jobs_get_json(d->jobs, id, &r->result);
+        if (k == -ENOENT)
+                return rsd_reply_error(r, RSD_RPC_NOT_FOUND, "no job %lld", (long long)id);
+        return k < 0 ? storage_error(d, r, k, "cannot read the job") : 0;
+}
+
+static int m_job_cancel(rsd_daemon *d, rsd_client *c, const cJSON *params, rsd_reply *r) {
+        int64_t id;
+        if (param_int(r, params, "id", true, 0, 1, INT64_C(1) << 53, &id) < 0 || no_jobs(d, r) < 0)
+                return r->error_code;
+        int k = rsd_jobs_cancel(d->jobs, id);
+        if (k == -ENOENT)
+                return rsd_reply_error(r, RSD_RPC_NOT_FOUND, "no job %lld", (long long)id);
+        if (k == -EALREADY)
+                return rsd_reply_error(r, RSD_RPC_INVALID_STATE, "job %lld has ended already", (long long)id);
+        if (k < 0)
+                return storage_error(d, r, k, "cannot cancel the job");
+        k = rsd_jobs_get_json(d->jobs, id, &r->result);
+        return k < 0 ? storage_error(d, r, k, "cannot read the job") : 0;
+}
+
 static const rsd_method methods[] = {
         {"daemon.status",    m_daemon_status,    {NULL}},
         {"device.list",      m_device_list,      {NULL}},
@@ -521,6 +982,15 @@ static const rsd_method methods[] = {
         {"scene.delete",     m_scene_delete,     {"id"}},
         {"scene.export",     m_scene_export,     {"id", "start", "count"}},
         {"scene.frame",      m_scene_frame,      {"id", "index"}},
+        {"scene.import",     m_scene_import,     {"path", "label", "format"}},
+        {"scene.process",    m_scene_process,    {"id", "all", "motion_threshold", "motion_max_fraction", "min_kept",
+                                                  "close_diameter", "max_frames"}},
+        {"scene.gt",         m_scene_gt,         {"id"}},
+        {"scene.noise",      m_scene_noise,      {"id", "index"}},
+        {"scene.render",     m_scene_render,     {"id", "index"}},
+        {"job.list",         m_job_list,         {"state", "limit"}},
+        {"job.get",          m_job_get,          {"id"}},
+        {"job.cancel",       m_job_cancel,       {"id"}},
         {"events.subscribe", m_events_subscribe, {"topics"}},
 };
 

@@ -34,7 +34,9 @@
  *  - range weights below 1e-30 are 0 (avoids denormals; they are 0 in float anyway soon
  *    after) and the nearest-neighbour indices are computed in integers (the toolbox's float
  *    arithmetic can land one pixel lower).
- * Measured at 848×480: see scripts/bench/consolidate (a few ms with 5% holes). */
+ * Single-threaded. Measured at 848×480 on a shared 2-CPU VM (scripts/bench/consolidate):
+ * 13 ms for the benchmark scene's closed median (2% holes), 34–94 ms with 20% random holes;
+ * 32 ms and 100 ms at 1280×720. The cost is 121 weights per hole pixel at full resolution. */
 #include "daemon/consolidate/consolidate.h"
 
 #include <errno.h>

@@ -12,16 +12,19 @@
  *      median of all frames, once (no iteration); the colour median is then recomputed from
  *      the kept frames (the later thesis version) and that one is the output and the guide;
  *   3. scene rejection: too few kept frames;
- *   4. depth median over the kept frames, zeros ignored (numpy nanmedian semantics), with
- *      the per-pixel count of valid samples;
+ *   4. depth median over the kept frames, zeros ignored (numpy nanmedian semantics, the
+ *      earlier thesis version; the later one counts zeros as samples, which zeroes pixels
+ *      invalid in half the frames and biases the rest low), with the per-pixel count of
+ *      valid samples;
  *   5. speckle removal: binary closing of the median's zero mask with a disk; every pixel
  *      in the closed mask is set to 0 (removes small valid islands and thin strips, fills
  *      nothing);
  *   6. hole filling: multi-scale cross-bilateral filter guided by the grey colour median,
  *      after the NYU Depth V2 toolbox's fill_depth_cross_bf (see cbf.c for what it does and
  *      where we differ);
- *   7. the thesis code's 5×5 median filter over the whole filled image, then clip to
- *      [0, max_depth_m];
+ *   7. the thesis code's 5×5 median filter over the whole filled image (unfilled zeros
+ *      take part, as in medfilt2; the border is replicated where medfilt2 pads zeros, which
+ *      would zero the corners), then clip to [0, max_depth_m];
  *   8. per kept frame, the noise representation: residual, dropout mask, scaled residual.
  *
  * Units: the unfilled median is in Z16 depth units (float, so the mean of two middle
@@ -61,9 +64,11 @@ const char *rsd_scene_verdict_to_string(rsd_scene_verdict v);   /* "ok", "too-fe
 
 /* Per pixel of the proxy GT. */
 typedef enum rsd_pixel_class {
-        RSD_PIXEL_HOLE,                 /* still 0: nothing to fill from */
-        RSD_PIXEL_MEASURED,             /* the median had a value that survived the closing */
-        RSD_PIXEL_FILLED,               /* filled by the cross-bilateral filter */
+        RSD_PIXEL_HOLE,                 /* 0 in the proxy GT: the fill found nothing (or the
+                                         * 5×5 median zeroed it) */
+        RSD_PIXEL_MEASURED,             /* the median had a value < max_depth_m that survived
+                                         * the closing (the 5×5 median still smooths it) */
+        RSD_PIXEL_FILLED,               /* a hole (closed mask or >= max_depth_m) now filled */
         _RSD_PIXEL_CLASS_MAX,
 } rsd_pixel_class;
 
@@ -157,7 +162,8 @@ typedef struct rsd_consolidate_result {
 
         uint8_t *color_median;          /* RGB8 (kept frames); NULL without colour */
         uint8_t *gray;                  /* grey of color_median, the fill's guide; NULL without */
-        float *median;                  /* unfilled depth median, Z16 units; 0 = no sample */
+        float *median;                  /* depth median before closing and fill, Z16 units;
+                                         * 0 = no sample */
         uint16_t *valid_count;          /* valid samples per pixel among the kept frames */
         uint8_t *median_valid;          /* 1 where median > 0 */
         uint8_t *closed_mask;           /* 1 where the closed zero mask set the median to 0
@@ -193,8 +199,8 @@ void rsd_consolidate_result_free(rsd_consolidate_result *r);
 
 /* Step 1. Per-element median of n >= 1 packed RGB8 frames (numpy median: the mean of the
  * two middle values for even n). ret_median gets it rounded half up; ret_median2 (may be
- * NULL) gets it exactly, doubled: the sum of the two middle values (2·m for odd n). Both
- * width·height·3. threads: 0 = one per CPU. */
+ * NULL) gets it exactly, doubled: the sum of the two middle values (2·m for odd n), which
+ * is what the motion score uses. Both width·height·3. threads: 0 = one per CPU. */
 int rsd_color_median(const uint8_t *const *frames, int n, int width, int height, int threads,
                      uint8_t *ret_median, uint16_t *ret_median2);
 

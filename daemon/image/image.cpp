@@ -2,6 +2,7 @@
 #include "daemon/image/image.h"
 
 #include <cerrno>
+#include <cmath>
 #include <cstdlib>
 #include <cstring>
 #include <vector>
@@ -45,6 +46,20 @@ extern "C" int rsd_png_encode_gray16(const uint16_t *data, int width, int height
         }
 }
 
+extern "C" int rsd_png_encode_gray8(const uint8_t *data, int width, int height, int level,
+                                    uint8_t **ret, size_t *ret_len) {
+        if (!data || width <= 0 || height <= 0)
+                return -EINVAL;
+        try {
+                cv::Mat m(height, width, CV_8UC1, const_cast<uint8_t *>(data));
+                return encode(m, level, ret, ret_len);
+        } catch (const cv::Exception &) {
+                return -EIO;
+        } catch (const std::bad_alloc &) {
+                return -ENOMEM;
+        }
+}
+
 extern "C" int rsd_png_encode_rgb8(const uint8_t *rgb, int width, int height, int level,
                                    uint8_t **ret, size_t *ret_len) {
         if (!rgb || width <= 0 || height <= 0)
@@ -64,6 +79,13 @@ extern "C" int rsd_png_decode(const uint8_t *buf, size_t len, int *ret_width, in
                               int *ret_channels, int *ret_bits, void **ret) {
         static const uint8_t sig[8] = {0x89, 'P', 'N', 'G', '\r', '\n', 0x1a, '\n'};
         if (!buf || len < 8 || std::memcmp(buf, sig, 8) != 0)
+                return -EBADMSG;
+        return rsd_image_decode(buf, len, ret_width, ret_height, ret_channels, ret_bits, ret);
+}
+
+extern "C" int rsd_image_decode(const uint8_t *buf, size_t len, int *ret_width, int *ret_height,
+                                int *ret_channels, int *ret_bits, void **ret) {
+        if (!buf || len < 8 || len > (size_t)INT32_MAX)
                 return -EBADMSG;
         try {
                 cv::Mat in(1, (int)len, CV_8UC1, const_cast<uint8_t *>(buf));
@@ -168,6 +190,68 @@ extern "C" int rsd_image_rgb_to_gray(const uint8_t *rgb, uint8_t *ret, int width
                 cv::cvtColor(in, out, cv::COLOR_RGB2GRAY);
                 if (out.data != ret)
                         return -EIO;   // OpenCV reallocated: shape mismatch, cannot happen
+                return 0;
+        } catch (const cv::Exception &) {
+                return -EIO;
+        } catch (const std::bad_alloc &) {
+                return -ENOMEM;
+        }
+}
+
+/* ---- pictures for people ---- */
+
+extern "C" int rsd_image_colormap(const float *v, const uint8_t *valid, int width, int height, double vmin,
+                                  double vmax, uint8_t *ret) {
+        if (!v || !ret || width <= 0 || height <= 0)
+                return -EINVAL;
+        try {
+                cv::Mat src(height, width, CV_32FC1, const_cast<float *>(v)), g8(height, width, CV_8UC1), bgr;
+                double span = vmax > vmin ? vmax - vmin : 1;
+                for (int y = 0; y < height; y++)
+                        for (int x = 0; x < width; x++) {
+                                float f = src.at<float>(y, x);
+                                double t = std::isfinite(f) ? (f - vmin) / span : 0;
+                                g8.at<uint8_t>(y, x) = (uint8_t)(t < 0 ? 0 : t > 1 ? 255 : t * 255 + 0.5);
+                        }
+                cv::applyColorMap(g8, bgr, cv::COLORMAP_TURBO);
+                cv::Mat out(height, width, CV_8UC3, ret);
+                cv::cvtColor(bgr, out, cv::COLOR_BGR2RGB);
+                for (int y = 0; y < height; y++)
+                        for (int x = 0; x < width; x++) {
+                                size_t i = (size_t)y * width + x;
+                                if ((valid && !valid[i]) || !std::isfinite(v[i]))
+                                        out.at<cv::Vec3b>(y, x) = cv::Vec3b(0, 0, 0);
+                        }
+                return 0;
+        } catch (const cv::Exception &) {
+                return -EIO;
+        } catch (const std::bad_alloc &) {
+                return -ENOMEM;
+        }
+}
+
+extern "C" int rsd_image_text(uint8_t *rgb, int width, int height, int x, int y, double scale, const char *text) {
+        if (!rgb || !text || width <= 0 || height <= 0)
+                return -EINVAL;
+        try {
+                cv::Mat m(height, width, CV_8UC3, rgb);
+                int thick = scale >= 1 ? 2 : 1;
+                cv::putText(m, text, cv::Point(x, y), cv::FONT_HERSHEY_SIMPLEX, 0.6 * scale, cv::Scalar(0, 0, 0),
+                            thick + 2, cv::LINE_AA);
+                cv::putText(m, text, cv::Point(x, y), cv::FONT_HERSHEY_SIMPLEX, 0.6 * scale,
+                            cv::Scalar(255, 255, 255), thick, cv::LINE_AA);
+                return 0;
+        } catch (const cv::Exception &) {
+                return -EIO;
+        }
+}
+
+extern "C" int rsd_image_resize_rgb(const uint8_t *src, int sw, int sh, uint8_t *ret, int dw, int dh) {
+        if (!src || !ret || sw <= 0 || sh <= 0 || dw <= 0 || dh <= 0)
+                return -EINVAL;
+        try {
+                cv::Mat in(sh, sw, CV_8UC3, const_cast<uint8_t *>(src)), out(dh, dw, CV_8UC3, ret);
+                cv::resize(in, out, cv::Size(dw, dh), 0, 0, dw < sw ? cv::INTER_AREA : cv::INTER_NEAREST);
                 return 0;
         } catch (const cv::Exception &) {
                 return -EIO;

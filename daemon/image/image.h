@@ -12,6 +12,9 @@ extern "C" {
 /* Encode a 16-bit single-channel image as PNG. *ret is malloc'd. level: zlib 0..9. */
 int rsd_png_encode_gray16(const uint16_t *data, int width, int height, int level,
                           uint8_t **ret, size_t *ret_len);
+/* Encode an 8-bit single-channel image (masks) as PNG. */
+int rsd_png_encode_gray8(const uint8_t *data, int width, int height, int level,
+                         uint8_t **ret, size_t *ret_len);
 /* Encode packed RGB8 (R first) as PNG. */
 int rsd_png_encode_rgb8(const uint8_t *rgb, int width, int height, int level,
                         uint8_t **ret, size_t *ret_len);
@@ -21,6 +24,21 @@ int rsd_png_encode_rgb8(const uint8_t *rgb, int width, int height, int level,
  * nearest of those two. -EBADMSG when the data is not a decodable PNG. */
 int rsd_png_decode(const uint8_t *buf, size_t len, int *ret_width, int *ret_height,
                    int *ret_channels, int *ret_bits, void **ret);
+
+/* The same for any format OpenCV reads (PNG, JPEG, ...). */
+int rsd_image_decode(const uint8_t *buf, size_t len, int *ret_width, int *ret_height,
+                     int *ret_channels, int *ret_bits, void **ret);
+
+/* ---- Pictures for people (scene render) ---- */
+
+/* Maps v (width·height floats) to colours with the turbo colour map: vmin blue, vmax red;
+ * pixels where valid is 0 (valid may be NULL) or v is not finite are black. ret is RGB8. */
+int rsd_image_colormap(const float *v, const uint8_t *valid, int width, int height, double vmin,
+                       double vmax, uint8_t *ret);
+/* Writes text on RGB8 at (x, y) (baseline left), white on a dark outline; scale 1 ≈ 22 px. */
+int rsd_image_text(uint8_t *rgb, int width, int height, int x, int y, double scale, const char *text);
+/* Resizes RGB8 (area interpolation when shrinking, nearest otherwise). */
+int rsd_image_resize_rgb(const uint8_t *src, int sw, int sh, uint8_t *ret, int dw, int dh);
 
 /* ---- Consolidation helpers (daemon/consolidate). Buffers are row-major, unpadded. ---- */
 

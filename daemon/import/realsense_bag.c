@@ -848,6 +848,9 @@ static int finish(ctx *c) {
                         copy_str(ro->name, sizeof(ro->name), o->name);
                         ro->value = o->value;
                 }
+                if (option_name_eq(o->name, "Stereo Baseline") && isfinite(o->value) && o->value > 0 &&
+                    o->value < 1000)
+                        rec->stereo_baseline_m = float_decimal(o->value) / 1000.0;
                 if (option_name_eq(o->name, "Depth Units")) {
                         if (!isfinite(o->value) || o->value <= 0 || o->value > 0.1f)
                                 return fail(c, -EBADMSG, "implausible depth units %g m on sensor %u",

@@ -92,6 +92,8 @@ typedef struct rsd_rs_recording {
         rsd_rs_stream depth;
         double depth_scale;           /* metres per depth unit */
         bool depth_scale_assumed;     /* no Depth Units option recorded: 0.001 assumed */
+        double stereo_baseline_m;     /* the depth sensor's "Stereo Baseline" option (recorded in
+                                       * mm); 0 when not recorded */
         rsd_rs_option depth_options[64]; /* options of the depth sensor (Laser Power, ...) */
         size_t n_depth_options;
 

@@ -7,7 +7,9 @@
 
 #include "common/log.h"
 #include "common/util.h"
+#include "daemon/device/sim.h"
 #include "daemon/image/image.h"
+#include "daemon/scene/process.h"
 
 /* Encodes in flight at once. A frame arriving while all are busy is dropped and counted:
  * a camera does not wait either. */
@@ -116,6 +118,17 @@ static void emit_state(rsd_daemon *d, int64_t scene_id, const char *state, const
         rsd_daemon_emit(d, RSD_TOPIC_SCENE, "scene.state", p);
 }
 
+/* The simulator knows the clean depth: keep it with the scene, for evaluation. */
+static void save_truth(rsd_recorder *r) {
+        const rsd_sim_render *sr = rsd_sim_camera_get_render(r->d->camera);
+        if (!sr || sr->rect.w != r->width || sr->rect.h != r->height || sr->rect.x != 0 || sr->rect.y != 0)
+                return;
+        int k = rsd_scene_truth_save(r->d->store, r->scene_id, r->width, r->height, sr->z);
+        if (k < 0)
+                log_warning_errno(k, "scene %lld: cannot store the simulator's clean depth: %s, ignoring",
+                                  (long long)r->scene_id, rsd_store_errmsg(r->d->store));
+}
+
 /* Decides the outcome once; frames still encoding are discarded when they return.
  * Never frees r: every entry point (frame, encode done, event, abort) ends with
  * recorder_free_if_idle(), so r is valid for the whole of each. */
@@ -149,6 +162,8 @@ static void recorder_finish(rsd_recorder *r, const char *state, const char *reas
                 state = "failed";
                 reason = why;
         }
+        if (strcmp(state, "complete") == 0 && d->camera && rsd_camera_is_sim(d->camera))
+                save_truth(r);
         if (strcmp(state, "complete") == 0)
                 log_info("scene %lld: complete, %d frames (%d dropped, %d flagged by the motion preview)",
                          (long long)r->scene_id, r->stored, r->dropped, r->flagged);

@@ -35,14 +35,26 @@ const char *rsd_store_errmsg(rsd_store *s) {
         return s->errbuf[0] ? s->errbuf : sqlite3_errmsg(s->db);
 }
 
+sqlite3 *rsd_store_db(rsd_store *s) { return s->db; }
+
 /* Saves the error, ends a transaction SQLite left open (SQLITE_FULL may already have rolled
  * it back), and maps rc to a negative errno. */
-static int fail_rollback(rsd_store *s, int rc) {
+int rsd_store_fail(rsd_store *s, int rc) {
         snprintf(s->errbuf, sizeof(s->errbuf), "%s", sqlite3_errmsg(s->db));
         if (!sqlite3_get_autocommit(s->db))
                 sqlite3_exec(s->db, "ROLLBACK", NULL, NULL, NULL);
         int r = rsd_store_errno(rc);
         return r < 0 ? r : -EIO;
+}
+
+int rsd_store_begin(rsd_store *s) {
+        int rc = sqlite3_exec(s->db, "BEGIN IMMEDIATE", NULL, NULL, NULL);
+        return rc == SQLITE_OK ? 0 : rsd_store_fail(s, rc);
+}
+
+int rsd_store_commit(rsd_store *s) {
+        int rc = sqlite3_exec(s->db, "COMMIT", NULL, NULL, NULL);
+        return rc == SQLITE_OK ? 0 : rsd_store_fail(s, rc);
 }
 
 static void now_iso(char *buf, size_t n) {
@@ -259,7 +271,7 @@ int rsd_store_camera_upsert(rsd_store *s, const rsd_camera_info *info, const rsd
         return 0;
 fail:
         sqlite3_finalize(st);
-        return fail_rollback(s, rc);
+        return rsd_store_fail(s, rc);
 }
 
 int rsd_store_scene_create(rsd_store *s, const rsd_scene_new *n, int64_t *ret_id) {
@@ -347,7 +359,7 @@ int rsd_store_frame_add(rsd_store *s, int64_t scene_id, const rsd_stored_frame *
         return 0;
 fail:
         sqlite3_finalize(st);
-        return fail_rollback(s, rc);
+        return rsd_store_fail(s, rc);
 }
 
 int rsd_store_scene_finish(rsd_store *s, int64_t scene_id, const char *state, const char *reason,
@@ -405,7 +417,7 @@ int rsd_store_scene_state(rsd_store *s, int64_t scene_id, char *buf, size_t n) {
         "s.id, s.label, s.state, s.created_at, s.frames_stored, s.width, s.height, s.fps, c.model, " \
         "c.serial, s.reason, s.finished_at, s.frames_requested, s.frames_dropped, s.frames_flagged, " \
         "s.bytes, c.firmware, c.driver, s.baseline_m, s.depth_scale, s.fx, s.fy, s.cx, s.cy, " \
-        "s.emitter_on, s.laser_power_mw, s.exposure_us, s.gain"
+        "s.emitter_on, s.laser_power_mw, s.exposure_us, s.gain, s.source"
 
 static void add_text_or_null(cJSON *o, const char *k, sqlite3_stmt *st, int col) {
         if (sqlite3_column_type(st, col) == SQLITE_NULL)
@@ -433,6 +445,8 @@ static cJSON *scene_row_json(rsd_store *s, sqlite3_stmt *st, bool detail) {
         add_text_or_null(o, "reason", st, 10);
         add_text_or_null(o, "finished_at", st, 11);
         cJSON_AddNumberToObject(o, "frames_requested", sqlite3_column_int(st, 12));
+        cJSON_AddNumberToObject(o, "frames_stored", sqlite3_column_int(st, 4));
+        add_text_or_null(o, "source", st, 28);
         cJSON_AddNumberToObject(o, "frames_dropped", sqlite3_column_int(st, 13));
         cJSON_AddNumberToObject(o, "frames_flagged", sqlite3_column_int(st, 14));
         cJSON_AddNumberToObject(o, "bytes", (double)sqlite3_column_int64(st, 15));
@@ -604,4 +618,69 @@ void rsd_frame_blobs_free(rsd_frame_blobs *b) {
         free(b->depth_png);
         free(b->color_png);
         b->depth_png = b->color_png = NULL;
+}
+
+int rsd_store_scene_frames_json(rsd_store *s, int64_t scene_id, cJSON **ret) {
+        s->errbuf[0] = 0;
+        sqlite3_stmt *st;
+        int rc = sqlite3_prepare_v2(s->db, "SELECT idx, timestamp_ms, flags, motion_score, rejected, reject_reason "
+                                    "FROM frames WHERE scene_id = ?1 ORDER BY idx", -1, &st, NULL);
+        if (rc != SQLITE_OK)
+                return rsd_store_fail(s, rc);
+        sqlite3_bind_int64(st, 1, scene_id);
+        cJSON *arr = cJSON_CreateArray();
+        while ((rc = sqlite3_step(st)) == SQLITE_ROW) {
+                cJSON *f = cJSON_CreateObject();
+                cJSON_AddNumberToObject(f, "index", sqlite3_column_int(st, 0));
+                cJSON_AddNumberToObject(f, "timestamp_ms", sqlite3_column_double(st, 1));
+                cJSON_AddNumberToObject(f, "flags", sqlite3_column_int(st, 2));
+                if (sqlite3_column_type(st, 3) == SQLITE_NULL)
+                        cJSON_AddNullToObject(f, "motion_score");
+                else
+                        cJSON_AddNumberToObject(f, "motion_score", sqlite3_column_double(st, 3));
+                if (sqlite3_column_type(st, 4) == SQLITE_NULL)
+                        cJSON_AddNullToObject(f, "rejected");
+                else
+                        cJSON_AddBoolToObject(f, "rejected", sqlite3_column_int(st, 4));
+                add_text_or_null(f, "reason", st, 5);
+                cJSON_AddItemToArray(arr, f);
+        }
+        sqlite3_finalize(st);
+        if (rc != SQLITE_DONE) {
+                cJSON_Delete(arr);
+                return rsd_store_fail(s, rc);
+        }
+        *ret = arr;
+        return 0;
+}
+
+int rsd_store_scene_processing_json(rsd_store *s, int64_t scene_id, cJSON **ret) {
+        s->errbuf[0] = 0;
+        sqlite3_stmt *st;
+        int rc = sqlite3_prepare_v2(s->db, "SELECT processed_at, params, summary FROM scene_gt WHERE scene_id = ?1",
+                                    -1, &st, NULL);
+        if (rc != SQLITE_OK)
+                return rsd_store_fail(s, rc);
+        sqlite3_bind_int64(st, 1, scene_id);
+        rc = sqlite3_step(st);
+        if (rc == SQLITE_DONE) {
+                sqlite3_finalize(st);
+                *ret = cJSON_CreateNull();
+                return 0;
+        }
+        if (rc != SQLITE_ROW) {
+                sqlite3_finalize(st);
+                return rsd_store_fail(s, rc);
+        }
+        cJSON *o = cJSON_Parse((const char *)sqlite3_column_text(st, 2));
+        if (!cJSON_IsObject(o)) {
+                cJSON_Delete(o);
+                o = cJSON_CreateObject();
+        }
+        cJSON_AddStringToObject(o, "processed_at", (const char *)sqlite3_column_text(st, 0));
+        cJSON *p = cJSON_Parse((const char *)sqlite3_column_text(st, 1));
+        cJSON_AddItemToObject(o, "params", p ? p : cJSON_CreateNull());
+        sqlite3_finalize(st);
+        *ret = o;
+        return 0;
 }

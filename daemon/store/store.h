@@ -21,6 +21,15 @@ int rsd_store_open(const char *path, const rsd_migration *migrations, int n_migr
 void rsd_store_close(rsd_store *s);   /* NULL-safe */
 const char *rsd_store_path(rsd_store *s);
 const char *rsd_store_errmsg(rsd_store *s);   /* the last SQLite error, for messages */
+/* The connection, for modules with tables of their own (jobs, consolidation). A store is
+ * used by one thread only; a worker thread opens its own. */
+sqlite3 *rsd_store_db(rsd_store *s);
+/* Remembers SQLite's current error for rsd_store_errmsg, rolls back an open transaction,
+ * and returns rc as a negative errno. */
+int rsd_store_fail(rsd_store *s, int rc);
+/* BEGIN IMMEDIATE / COMMIT, errors as negative errno (with the message kept). */
+int rsd_store_begin(rsd_store *s);
+int rsd_store_commit(rsd_store *s);
 int rsd_store_schema_version(rsd_store *s);
 /* Caps the database file at about max_bytes (PRAGMA max_page_count): writes beyond fail
  * as a full disk would, with SQLITE_FULL, so a quota behaves like the real thing. */
@@ -68,6 +77,10 @@ int rsd_store_scene_json(rsd_store *s, int64_t scene_id, bool detail, cJSON **re
 int rsd_store_scene_list_json(rsd_store *s, const char *label, const char *state, int limit,
                               int offset, cJSON **ret);
 int rsd_store_scene_counts_json(rsd_store *s, cJSON **ret);
+
+/* scene.get's "frames" array and "processing" object (null when not processed). */
+int rsd_store_scene_frames_json(rsd_store *s, int64_t scene_id, cJSON **ret);
+int rsd_store_scene_processing_json(rsd_store *s, int64_t scene_id, cJSON **ret);
 
 /* One frame's PNG blobs (malloc'd copies). -ENOENT if absent. */
 typedef struct rsd_frame_blobs {

@@ -11,8 +11,10 @@ integration_tests = [
   ['test_protocol_doc', 120],
   ['test_socket_activation', 120],
   ['test_rsdctl', 120],
+  ['test_rsdctl_jobs', 150],
   ['test_storage_full', 120],
   ['test_watchdog', 120],
+  ['test_consolidation', 240],
 ]
 
 # tests/meson.build's test_env sets RSD_BUILD_DIR, RSD_SOURCE_DIR and the sanitizer options.

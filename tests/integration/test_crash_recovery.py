@@ -48,7 +48,7 @@ class CrashRecovery(RsdTestCase):
         self.assertEqual(s["state"], "failed")
         self.assertEqual(s["reason"], sc["reason"])
         self.assertRegex(s["reason"], r"(?i)interrupt")
-        self.assertEqual(s["frames"], len(rows))
+        self.assertEqual(s["frames_stored"], len(rows))
         self.assertEqual(s["frames_requested"], 3000)
         st = c.call("daemon.status")
         self.assertEqual(st["scenes"]["failed"], 1, st)

@@ -19,7 +19,7 @@ class Disturbance(RsdTestCase):
     def check_scene(self, d, c, sid, got):
         s = c.call("scene.get", {"id": sid})
         self.assertEqual(s["state"], "complete", s)
-        self.assertEqual(s["frames"], FRAMES)
+        self.assertEqual(s["frames_stored"], FRAMES)
         sc = db_scene(d.db, sid)
         self.assertEqual(sc["state"], "complete")
         self.assertEqual(sc["frames_stored"], FRAMES)

@@ -108,7 +108,7 @@ class Events(RsdTestCase):
         n = db_frame_count(d.db, sid)
         self.assertGreaterEqual(n, 5)
         self.assertEqual(db_scene(d.db, sid)["frames_stored"], n)
-        self.assertEqual(s["frames"], n)
+        self.assertEqual(s["frames_stored"], n)
         self.assertEqual([r["idx"] for r in db_frames(d.db, sid)], list(range(n)),
                          "gaps in the stored frames of the cancelled scene")
         self.assertIsNone(other.call("daemon.status")["recording"])
@@ -140,7 +140,7 @@ class Events(RsdTestCase):
         self.assertEqual(res.json["state"], "recording")
         c = self.client(d)
         self.assertEqual(c.call("scene.get", {"id": sid})["state"], "recording")
-        rsdtest.poll_until(lambda: c.call("scene.get", {"id": sid})["frames"] >= 30,
+        rsdtest.poll_until(lambda: c.call("scene.get", {"id": sid})["frames_stored"] >= 30,
                            timeout=rsdtest.T_RECORD, what="30 frames stored")
         self.assertCtl(d.rsdctl("scene", "cancel", sid))
         s = c.call("scene.get", {"id": sid})

@@ -82,7 +82,7 @@ class Shutdown(RsdTestCase):
         s = c2.call("scene.get", {"id": sid})
         self.assertEqual(s["state"], "failed")
         self.assertEqual(s["reason"], sc["reason"])
-        self.assertEqual(s["frames"], len(rows))
+        self.assertEqual(s["frames_stored"], len(rows))
         self.assertEqual(db_frame_count(d.db, sid), len(rows))
         sid2, _, _, _ = self.record(d, frames=5)
         self.assertEqual(d.stop(signal.SIGTERM), 0)

@@ -31,7 +31,7 @@ class SocketActivation(RsdTestCase):
         res = self.assertCtl(d.rsdctl("status", json_out=True))
         self.assertEqual(res.json["pid"], d.pid)
         sid, _, _, _ = self.record(d, frames=10, label="activated")
-        self.assertEqual(c.call("scene.get", {"id": sid})["frames"], 10)
+        self.assertEqual(c.call("scene.get", {"id": sid})["frames_stored"], 10)
         self.assertEqual(d.stop(signal.SIGTERM), 0)
         self.assertIn("STOPPING=1", d.notify_lines())
 

@@ -30,13 +30,13 @@ class StorageFull(RsdTestCase):
         s = c.call("scene.get", {"id": sid})
         self.assertEqual(s["state"], "failed")
         self.assertEqual(s["reason"], final["reason"])
-        self.assertGreater(s["frames"], 0, "no frame fitted at all: the cap is too small for this test")
-        self.assertLess(s["frames"], 200)
+        self.assertGreater(s["frames_stored"], 0, "no frame fitted at all: the cap is too small for this test")
+        self.assertLess(s["frames_stored"], 200)
 
         # what was stored is intact and consistent with the counters
         self.assertEqual(db_integrity(d.db), ["ok"])
         rows = db_frames(d.db, sid)
-        self.assertEqual(len(rows), s["frames"])
+        self.assertEqual(len(rows), s["frames_stored"])
         self.assertEqual([r["idx"] for r in rows], list(range(len(rows))))
         self.assertEqual(db_scene(d.db, sid)["state"], "failed")
         res, atts = c.call_with_attachments("scene.frame", {"id": sid, "index": len(rows) - 1})
@@ -49,7 +49,7 @@ class StorageFull(RsdTestCase):
         sid2 = c.call("scene.record", {"frames": 3})["scene_id"]
         c.collect_until(lambda m: m.get("method") == "scene.state"
                         and m["params"]["scene_id"] == sid2 and m["params"]["state"] == "complete")
-        self.assertEqual(c.call("scene.get", {"id": sid2})["frames"], 3)
+        self.assertEqual(c.call("scene.get", {"id": sid2})["frames_stored"], 3)
 
 
 if __name__ == "__main__":

@@ -16,7 +16,7 @@ class Unplug(RsdTestCase):
         c = self.client(d)          # all topics
         sc_only = self.client(d)    # scene events only
         other = self.client(d)      # not subscribed
-        self.assertEqual(set(c.call("events.subscribe")["topics"]), {"scene", "camera"})
+        self.assertEqual(set(c.call("events.subscribe")["topics"]), {"scene", "camera", "job"})
         self.assertEqual(sc_only.call("events.subscribe", {"topics": ["scene"]})["topics"], ["scene"])
         serial = other.call("device.info")["serial"]
 
@@ -76,7 +76,7 @@ class Unplug(RsdTestCase):
         self.assertGreater(n, 0, "frames stored before the unplug were dropped")
         self.assertLessEqual(n, 50, "frames stored after the unplug at frame 50?")
         self.assertEqual(sc["frames_stored"], n)
-        self.assertEqual(s["frames"], n)
+        self.assertEqual(s["frames_stored"], n)
         self.assertEqual([r["idx"] for r in db_frames(d.db, sid)], list(range(n)))
 
         # the daemon kept serving, and the camera is back

@@ -4,6 +4,7 @@ unit_tests = {
   'rpc' : ['test_rpc.c'],
   'store' : ['test_store.c'],
   'sim' : ['test_sim.c'],
+  'consolidate' : ['test_consolidate.c'],
 }
 foreach name, srcs : unit_tests
   exe = executable('test_' + name, srcs,
@@ -11,3 +12,13 @@ foreach name, srcs : unit_tests
     include_directories : inc)
   test(name, exe, suite : 'unit', env : test_env, timeout : 120)
 endforeach
+
+# The real D435 recording (librealsense's sample, Apache-2.0, tests/data/realsense/).
+realsense_bag = meson.project_source_root() / 'tests' / 'data' / 'realsense' / 'single_depth_color_640x480.bag'
+test('rosbag', executable('test_rosbag', 'test_rosbag.c', dependencies : [rsdd_dep], include_directories : inc),
+  args : [realsense_bag], suite : 'unit', env : test_env, timeout : 300)
+test('npy', executable('test_npy', 'test_npy.c', dependencies : [rsdd_dep], include_directories : inc),
+  args : [python.full_path()], suite : 'unit', env : test_env, timeout : 120)
+
+bench_consolidate = executable('bench_consolidate', '../bench/bench_consolidate.c',
+  dependencies : [rsdd_dep], include_directories : inc)

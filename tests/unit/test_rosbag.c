@@ -152,6 +152,7 @@ static void test_real_recording(const char *path) {
                         emitter = rec->depth_options[i].value == 1.0f;
         }
         CHECK(laser && emitter, "laser power 150 and emitter on among %zu options", rec->n_depth_options);
+        CHECK(fabs(rec->stereo_baseline_m - 0.0501707) < 1e-6, "stereo baseline %.7f m", rec->stereo_baseline_m);
 
         /* Timestamps: header stamps in the hardware clock, 6 fps apart; host time from metadata. */
         if (d->n_frames == 2) {

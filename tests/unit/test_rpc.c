@@ -114,7 +114,7 @@ static void test_with_sim(void) {
         CHECK(d.recorder == NULL);
         CHECK_INT(call("scene.get", buf, &res), 0);
         CHECK_STR(cJSON_GetObjectItem(res, "state")->valuestring, "complete");
-        CHECK_INT(cJSON_GetObjectItem(res, "frames")->valueint, 5);
+        CHECK_INT(cJSON_GetObjectItem(res, "frames_stored")->valueint, 5);
         cJSON_Delete(res);
         CHECK_INT(call("scene.cancel", buf, NULL), RSD_RPC_INVALID_STATE);   /* not recording */
         snprintf(buf, sizeof(buf), "{\"id\":%d,\"start\":5}", id);

@@ -1,0 +1,557 @@
+#include "daemon/jobs/jobs.h"
+
+#include <errno.h>
+#include <stdarg.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+
+#include "common/log.h"
+#include "common/util.h"
+
+#define PROGRESS_INTERVAL_USEC 100000
+#define PROGRESS_DB_INTERVAL_USEC 1000000
+#define MAX_QUEUED 10000   /* a limit on what clients can pile up */
+
+typedef struct job_event {
+        struct job_event *next;
+        unsigned topic;
+        char *method;
+        cJSON *params;
+} job_event;
+
+struct rsd_jobs {
+        rsd_daemon *d;
+        const rsd_job_kind *kinds;
+        int n_kinds;
+        uv_thread_t thread;
+        uv_mutex_t lock;
+        uv_cond_t cond;
+        uv_async_t async;
+        bool thread_started, stop;
+        /* under lock */
+        int64_t *queue;
+        int qlen, qcap;
+        int64_t running_id;
+        bool cancel_running;
+        job_event *ev_head, *ev_tail;
+        /* the worker's own connection */
+        rsd_store *wstore;
+};
+
+struct rsd_job_ctx {
+        rsd_jobs *j;
+        int64_t id;
+        cJSON *params;
+        cJSON *result;
+        char error[1024];
+        uint64_t last_progress, last_progress_db;
+        char kind[32];
+};
+
+static void now_iso(char *buf, size_t n) {
+        rsd_format_iso8601(rsd_wall_time(), buf, n);
+}
+
+/* ---- events from the worker to the loop ---- */
+
+static void push_event(rsd_jobs *j, unsigned topic, const char *method, cJSON *params) {
+        job_event *e = calloc(1, sizeof(*e));
+        if (!e || !(e->method = strdup(method))) {
+                free(e);
+                cJSON_Delete(params);
+                return;
+        }
+        e->topic = topic;
+        e->params = params;
+        uv_mutex_lock(&j->lock);
+        if (j->ev_tail)
+                j->ev_tail->next = e;
+        else
+                j->ev_head = e;
+        j->ev_tail = e;
+        uv_mutex_unlock(&j->lock);
+        uv_async_send(&j->async);
+}
+
+static void on_async(uv_async_t *a) {
+        rsd_jobs *j = a->data;
+        uv_mutex_lock(&j->lock);
+        job_event *e = j->ev_head;
+        j->ev_head = j->ev_tail = NULL;
+        uv_mutex_unlock(&j->lock);
+        bool changed = false;
+        while (e) {
+                job_event *next = e->next;
+                changed |= strcmp(e->method, "job.state") == 0;
+                rsd_daemon_emit(j->d, e->topic, e->method, e->params);
+                free(e->method);
+                free(e);
+                e = next;
+        }
+        if (changed)
+                rsd_daemon_status_changed(j->d);
+}
+
+static cJSON *state_event(int64_t id, const char *kind, const char *state, const char *error, cJSON *result) {
+        cJSON *p = cJSON_CreateObject();
+        cJSON_AddNumberToObject(p, "job_id", (double)id);
+        cJSON_AddStringToObject(p, "kind", kind);
+        cJSON_AddStringToObject(p, "state", state);
+        if (error)
+                cJSON_AddStringToObject(p, "error", error);
+        else
+                cJSON_AddNullToObject(p, "error");
+        cJSON_AddItemToObject(p, "result", result ? result : cJSON_CreateNull());
+        return p;
+}
+
+/* ---- the jobs table ---- */
+
+static int set_state(rsd_store *s, int64_t id, const char *state, const char *error, const cJSON *result,
+                     bool started, bool finished) {
+        char now[32];
+        now_iso(now, sizeof(now));
+        sqlite3_stmt *st;
+        int rc = sqlite3_prepare_v2(rsd_store_db(s),
+                "UPDATE jobs SET state = ?2, error = coalesce(?3, error), result = coalesce(?4, result), "
+                "started_at = CASE WHEN ?5 THEN ?7 ELSE started_at END, "
+                "finished_at = CASE WHEN ?6 THEN ?7 ELSE finished_at END, "
+                "progress = CASE WHEN ?2 = 'done' THEN 1 ELSE progress END WHERE id = ?1", -1, &st, NULL);
+        if (rc != SQLITE_OK)
+                return rsd_store_fail(s, rc);
+        char *res = result ? cJSON_PrintUnformatted(result) : NULL;
+        sqlite3_bind_int64(st, 1, id);
+        sqlite3_bind_text(st, 2, state, -1, SQLITE_STATIC);
+        if (error) sqlite3_bind_text(st, 3, error, -1, SQLITE_TRANSIENT); else sqlite3_bind_null(st, 3);
+        if (res) sqlite3_bind_text(st, 4, res, -1, SQLITE_TRANSIENT); else sqlite3_bind_null(st, 4);
+        sqlite3_bind_int(st, 5, started);
+        sqlite3_bind_int(st, 6, finished);
+        sqlite3_bind_text(st, 7, now, -1, SQLITE_TRANSIENT);
+        rc = sqlite3_step(st);
+        sqlite3_finalize(st);
+        free(res);
+        return rc == SQLITE_DONE ? 0 : rsd_store_fail(s, rc);
+}
+
+static void save_progress(rsd_store *s, int64_t id, double progress, const char *stage) {
+        sqlite3_stmt *st;
+        if (sqlite3_prepare_v2(rsd_store_db(s), "UPDATE jobs SET progress = ?2, stage = ?3 WHERE id = ?1",
+                               -1, &st, NULL) != SQLITE_OK)
+                return;
+        sqlite3_bind_int64(st, 1, id);
+        sqlite3_bind_double(st, 2, progress);
+        sqlite3_bind_text(st, 3, stage ? stage : "", -1, SQLITE_TRANSIENT);
+        sqlite3_step(st);   /* progress is advisory: a busy database may skip an update */
+        sqlite3_finalize(st);
+}
+
+static cJSON *parse_or_null(const char *text) {
+        cJSON *v = text ? cJSON_Parse(text) : NULL;
+        return v ? v : cJSON_CreateNull();
+}
+
+#define JOB_COLUMNS "id, kind, state, progress, stage, scene_id, error, result, created_at, started_at, " \
+                    "finished_at, params"
+
+static cJSON *job_row_json(sqlite3_stmt *st) {
+        cJSON *o = cJSON_CreateObject();
+        cJSON_AddNumberToObject(o, "id", (double)sqlite3_column_int64(st, 0));
+        cJSON_AddStringToObject(o, "kind", (const char *)sqlite3_column_text(st, 1));
+        cJSON_AddStringToObject(o, "state", (const char *)sqlite3_column_text(st, 2));
+        cJSON_AddNumberToObject(o, "progress", sqlite3_column_double(st, 3));
+        static const char *const text_cols[] = {[4] = "stage", [6] = "error", [8] = "created_at",
+                                                [9] = "started_at", [10] = "finished_at"};
+        for (int c = 4; c <= 10; c++) {
+                if (!text_cols[c])
+                        continue;
+                if (sqlite3_column_type(st, c) == SQLITE_NULL)
+                        cJSON_AddNullToObject(o, text_cols[c]);
+                else
+                        cJSON_AddStringToObject(o, text_cols[c], (const char *)sqlite3_column_text(st, c));
+        }
+        if (sqlite3_column_type(st, 5) == SQLITE_NULL)
+                cJSON_AddNullToObject(o, "scene_id");
+        else
+                cJSON_AddNumberToObject(o, "scene_id", (double)sqlite3_column_int64(st, 5));
+        cJSON_AddItemToObject(o, "result", parse_or_null((const char *)sqlite3_column_text(st, 7)));
+        cJSON_AddItemToObject(o, "params", parse_or_null((const char *)sqlite3_column_text(st, 11)));
+        return o;
+}
+
+int rsd_jobs_get_json(rsd_jobs *j, int64_t id, cJSON **ret) {
+        rsd_store *s = j->d->store;
+        sqlite3_stmt *st;
+        int rc = sqlite3_prepare_v2(rsd_store_db(s), "SELECT " JOB_COLUMNS " FROM jobs WHERE id = ?1", -1, &st, NULL);
+        if (rc != SQLITE_OK)
+                return rsd_store_fail(s, rc);
+        sqlite3_bind_int64(st, 1, id);
+        rc = sqlite3_step(st);
+        int r = rc == SQLITE_ROW ? 0 : rc == SQLITE_DONE ? -ENOENT : rsd_store_fail(s, rc);
+        if (r == 0)
+                *ret = job_row_json(st);
+        sqlite3_finalize(st);
+        return r;
+}
+
+int rsd_jobs_list_json(rsd_jobs *j, const char *state, int limit, cJSON **ret) {
+        rsd_store *s = j->d->store;
+        sqlite3_stmt *st;
+        int rc = sqlite3_prepare_v2(rsd_store_db(s), "SELECT " JOB_COLUMNS " FROM jobs WHERE ?1 IS NULL OR "
+                                    "state = ?1 ORDER BY id DESC LIMIT ?2", -1, &st, NULL);
+        if (rc != SQLITE_OK)
+                return rsd_store_fail(s, rc);
+        if (state)
+                sqlite3_bind_text(st, 1, state, -1, SQLITE_TRANSIENT);
+        sqlite3_bind_int(st, 2, limit);
+        cJSON *o = cJSON_CreateObject(), *arr = cJSON_AddArrayToObject(o, "jobs");
+        while ((rc = sqlite3_step(st)) == SQLITE_ROW)
+                cJSON_AddItemToArray(arr, job_row_json(st));
+        sqlite3_finalize(st);
+        if (rc != SQLITE_DONE) {
+                cJSON_Delete(o);
+                return rsd_store_fail(s, rc);
+        }
+        *ret = o;
+        return 0;
+}
+
+/* ---- for run functions ---- */
+
+rsd_store *rsd_job_store(rsd_job_ctx *c) { return c->j->wstore; }
+const cJSON *rsd_job_params(rsd_job_ctx *c) { return c->params; }
+int64_t rsd_job_id(rsd_job_ctx *c) { return c->id; }
+
+bool rsd_job_cancelled(rsd_job_ctx *c) {
+        uv_mutex_lock(&c->j->lock);
+        bool r = c->j->cancel_running;
+        uv_mutex_unlock(&c->j->lock);
+        return r;
+}
+
+void rsd_job_progress(rsd_job_ctx *c, double fraction, const char *stage, int64_t scene_id) {
+        uint64_t now = rsd_now_usec();
+        if (fraction < 1 && now - c->last_progress < PROGRESS_INTERVAL_USEC)
+                return;
+        c->last_progress = now;
+        if (now - c->last_progress_db >= PROGRESS_DB_INTERVAL_USEC) {
+                c->last_progress_db = now;
+                save_progress(c->j->wstore, c->id, fraction, stage);
+        }
+        cJSON *p = cJSON_CreateObject();
+        cJSON_AddNumberToObject(p, "job_id", (double)c->id);
+        cJSON_AddStringToObject(p, "kind", c->kind);
+        cJSON_AddNumberToObject(p, "progress", RSD_CLAMP(fraction, 0.0, 1.0));
+        cJSON_AddStringToObject(p, "stage", stage ? stage : "");
+        if (scene_id > 0)
+                cJSON_AddNumberToObject(p, "scene_id", (double)scene_id);
+        else
+                cJSON_AddNullToObject(p, "scene_id");
+        push_event(c->j, RSD_TOPIC_JOB, "job.progress", p);
+}
+
+int rsd_job_fail(rsd_job_ctx *c, int err, const char *fmt, ...) {
+        va_list ap;
+        va_start(ap, fmt);
+        vsnprintf(c->error, sizeof(c->error), fmt, ap);
+        va_end(ap);
+        return err < 0 ? err : -EIO;
+}
+
+void rsd_job_set_result(rsd_job_ctx *c, cJSON *result) {
+        cJSON_Delete(c->result);
+        c->result = result;
+}
+
+void rsd_job_emit(rsd_job_ctx *c, unsigned topic, const char *method, cJSON *params) {
+        push_event(c->j, topic, method, params);
+}
+
+/* ---- the worker ---- */
+
+static const rsd_job_kind *find_kind(rsd_jobs *j, const char *name) {
+        for (int i = 0; i < j->n_kinds; i++)
+                if (strcmp(j->kinds[i].name, name) == 0)
+                        return &j->kinds[i];
+        return NULL;
+}
+
+static void run_one(rsd_jobs *j, int64_t id) {
+        rsd_job_ctx c = {.j = j, .id = id};
+        rsd_store *s = j->wstore;
+        sqlite3_stmt *st;
+        const rsd_job_kind *kind = NULL;
+        if (sqlite3_prepare_v2(rsd_store_db(s), "SELECT kind, params FROM jobs WHERE id = ?1 AND state = 'queued'",
+                               -1, &st, NULL) == SQLITE_OK) {
+                sqlite3_bind_int64(st, 1, id);
+                if (sqlite3_step(st) == SQLITE_ROW) {
+                        snprintf(c.kind, sizeof(c.kind), "%s", (const char *)sqlite3_column_text(st, 0));
+                        c.params = cJSON_Parse((const char *)sqlite3_column_text(st, 1));
+                        kind = find_kind(j, c.kind);
+                }
+                sqlite3_finalize(st);
+        }
+        if (!kind) {
+                log_warning("job %lld: unknown kind or no longer queued, skipping", (long long)id);
+                cJSON_Delete(c.params);
+                return;
+        }
+        set_state(s, id, "running", NULL, NULL, true, false);
+        push_event(j, RSD_TOPIC_JOB, "job.state", state_event(id, c.kind, "running", NULL, NULL));
+        log_info("job %lld (%s): running", (long long)id, c.kind);
+
+        int r = kind->run(&c);
+
+        uv_mutex_lock(&j->lock);
+        bool cancelled = j->cancel_running;
+        bool stopping = j->stop;
+        j->running_id = 0;
+        j->cancel_running = false;
+        uv_mutex_unlock(&j->lock);
+        const char *state;
+        if (r == 0) {
+                state = "done";
+        } else if (cancelled && !stopping) {
+                state = "cancelled";
+                snprintf(c.error, sizeof(c.error), "cancelled");
+        } else {
+                state = "failed";
+                if (stopping)
+                        snprintf(c.error, sizeof(c.error), "interrupted: rsdd is stopping");
+                else if (!c.error[0])
+                        snprintf(c.error, sizeof(c.error), "%s", strerror(-r));
+        }
+        int k = set_state(s, id, state, r == 0 ? NULL : c.error, c.result, false, true);
+        if (k < 0)
+                log_error("job %lld: cannot record its end (%s): %s", (long long)id, state, rsd_store_errmsg(s));
+        if (r == 0)
+                log_info("job %lld (%s): done", (long long)id, c.kind);
+        else
+                log_warning("job %lld (%s): %s: %s", (long long)id, c.kind, state, c.error);
+        push_event(j, RSD_TOPIC_JOB, "job.state",
+                   state_event(id, c.kind, state, r == 0 ? NULL : c.error,
+                               c.result ? cJSON_Duplicate(c.result, 1) : NULL));
+        cJSON_Delete(c.result);
+        cJSON_Delete(c.params);
+}
+
+static void worker(void *arg) {
+        rsd_jobs *j = arg;
+        for (;;) {
+                uv_mutex_lock(&j->lock);
+                while (!j->stop && j->qlen == 0)
+                        uv_cond_wait(&j->cond, &j->lock);
+                if (j->stop) {
+                        uv_mutex_unlock(&j->lock);
+                        break;
+                }
+                int64_t id = j->queue[0];
+                memmove(j->queue, j->queue + 1, (size_t)(j->qlen - 1) * sizeof(int64_t));
+                j->qlen--;
+                j->running_id = id;
+                j->cancel_running = false;
+                uv_mutex_unlock(&j->lock);
+                run_one(j, id);
+        }
+}
+
+/* ---- the loop side ---- */
+
+static int enqueue(rsd_jobs *j, int64_t id) {
+        uv_mutex_lock(&j->lock);
+        int r = 0;
+        if (j->qlen >= MAX_QUEUED) {
+                r = -ENOBUFS;
+        } else if (j->qlen == j->qcap) {
+                int cap = j->qcap ? j->qcap * 2 : 16;
+                int64_t *q = realloc(j->queue, (size_t)cap * sizeof(*q));
+                if (!q)
+                        r = -ENOMEM;
+                else {
+                        j->queue = q;
+                        j->qcap = cap;
+                }
+        }
+        if (r == 0) {
+                j->queue[j->qlen++] = id;
+                uv_cond_signal(&j->cond);
+        }
+        uv_mutex_unlock(&j->lock);
+        return r;
+}
+
+/* Interrupted jobs fail; queued ones run again. */
+static int recover(rsd_jobs *j) {
+        rsd_store *s = j->d->store;
+        char now[32];
+        now_iso(now, sizeof(now));
+        sqlite3_stmt *st;
+        int rc = sqlite3_prepare_v2(rsd_store_db(s), "UPDATE jobs SET state = 'failed', finished_at = ?1, "
+                                    "error = 'interrupted: rsdd stopped while it ran' WHERE state = 'running'",
+                                    -1, &st, NULL);
+        if (rc != SQLITE_OK)
+                return rsd_store_fail(s, rc);
+        sqlite3_bind_text(st, 1, now, -1, SQLITE_TRANSIENT);
+        rc = sqlite3_step(st);
+        sqlite3_finalize(st);
+        if (rc != SQLITE_DONE)
+                return rsd_store_fail(s, rc);
+        int n = sqlite3_changes(rsd_store_db(s));
+        if (n > 0)
+                log_warning("%d job(s) were interrupted by an earlier stop and are now marked failed", n);
+        rc = sqlite3_prepare_v2(rsd_store_db(s), "SELECT id FROM jobs WHERE state = 'queued' ORDER BY id", -1, &st, NULL);
+        if (rc != SQLITE_OK)
+                return rsd_store_fail(s, rc);
+        while (sqlite3_step(st) == SQLITE_ROW)
+                enqueue(j, sqlite3_column_int64(st, 0));
+        sqlite3_finalize(st);
+        return 0;
+}
+
+int rsd_jobs_new(rsd_daemon *d, const rsd_job_kind *kinds, int n_kinds, rsd_jobs **ret) {
+        rsd_jobs *j = calloc(1, sizeof(*j));
+        if (!j)
+                return -ENOMEM;
+        j->d = d;
+        j->kinds = kinds;
+        j->n_kinds = n_kinds;
+        char *err = NULL;
+        int k = rsd_store_open(rsd_store_path(d->store), rsd_migrations, rsd_migrations_count, &j->wstore, &err);
+        if (k < 0) {
+                log_error("jobs: cannot open the database for the worker: %s", err ? err : strerror(-k));
+                free(err);
+                free(j);
+                return k;
+        }
+        uv_mutex_init(&j->lock);
+        uv_cond_init(&j->cond);
+        uv_async_init(d->loop, &j->async, on_async);
+        j->async.data = j;
+        if ((k = recover(j)) < 0)
+                log_warning_errno(k, "jobs: cannot recover earlier jobs: %m, ignoring");
+        k = uv_thread_create(&j->thread, worker, j);
+        if (k < 0) {
+                rsd_jobs_free(j);
+                return k;
+        }
+        j->thread_started = true;
+        *ret = j;
+        return 0;
+}
+
+static void on_async_closed(uv_handle_t *h) {
+        rsd_jobs *j = h->data;
+        rsd_store_close(j->wstore);
+        uv_mutex_destroy(&j->lock);
+        uv_cond_destroy(&j->cond);
+        free(j->queue);
+        free(j);
+}
+
+void rsd_jobs_free(rsd_jobs *j) {
+        if (!j)
+                return;
+        uv_mutex_lock(&j->lock);
+        j->stop = true;
+        if (j->running_id)
+                j->cancel_running = true;
+        uv_cond_broadcast(&j->cond);
+        uv_mutex_unlock(&j->lock);
+        if (j->thread_started)
+                uv_thread_join(&j->thread);
+        on_async(&j->async);   /* deliver what the worker said last */
+        uv_close((uv_handle_t *)&j->async, on_async_closed);
+}
+
+int rsd_jobs_submit(rsd_jobs *j, const char *kind, cJSON *params, int64_t scene_id, int64_t *ret_id) {
+        rsd_store *s = j->d->store;
+        if (!find_kind(j, kind)) {
+                cJSON_Delete(params);
+                return -EINVAL;
+        }
+        char now[32];
+        now_iso(now, sizeof(now));
+        char *text = params ? cJSON_PrintUnformatted(params) : strdup("{}");
+        cJSON_Delete(params);
+        if (!text)
+                return -ENOMEM;
+        sqlite3_stmt *st;
+        int rc = sqlite3_prepare_v2(rsd_store_db(s), "INSERT INTO jobs (kind, params, state, scene_id, created_at) "
+                                    "VALUES (?1, ?2, 'queued', ?3, ?4)", -1, &st, NULL);
+        if (rc != SQLITE_OK) {
+                free(text);
+                return rsd_store_fail(s, rc);
+        }
+        sqlite3_bind_text(st, 1, kind, -1, SQLITE_STATIC);
+        sqlite3_bind_text(st, 2, text, -1, SQLITE_TRANSIENT);
+        if (scene_id > 0)
+                sqlite3_bind_int64(st, 3, scene_id);
+        else
+                sqlite3_bind_null(st, 3);
+        sqlite3_bind_text(st, 4, now, -1, SQLITE_TRANSIENT);
+        rc = sqlite3_step(st);
+        sqlite3_finalize(st);
+        free(text);
+        if (rc != SQLITE_DONE)
+                return rsd_store_fail(s, rc);
+        int64_t id = sqlite3_last_insert_rowid(rsd_store_db(s));
+        int k = enqueue(j, id);
+        if (k < 0) {
+                set_state(s, id, "failed", "too many queued jobs", NULL, false, true);
+                return k;
+        }
+        rsd_daemon_emit(j->d, RSD_TOPIC_JOB, "job.state", state_event(id, kind, "queued", NULL, NULL));
+        rsd_daemon_status_changed(j->d);
+        *ret_id = id;
+        return 0;
+}
+
+int rsd_jobs_cancel(rsd_jobs *j, int64_t id) {
+        uv_mutex_lock(&j->lock);
+        int found = 0;
+        for (int i = 0; i < j->qlen; i++)
+                if (j->queue[i] == id) {
+                        memmove(j->queue + i, j->queue + i + 1, (size_t)(j->qlen - i - 1) * sizeof(int64_t));
+                        j->qlen--;
+                        found = 1;
+                        break;
+                }
+        if (!found && j->running_id == id) {
+                j->cancel_running = true;
+                found = 2;
+        }
+        uv_mutex_unlock(&j->lock);
+        if (found == 2)
+                return 0;   /* the worker records the end when the job notices */
+        cJSON *job;
+        int k = rsd_jobs_get_json(j, id, &job);
+        if (k < 0)
+                return k;
+        const char *state = cJSON_GetObjectItem(job, "state")->valuestring;
+        char kind[32];
+        snprintf(kind, sizeof(kind), "%s", cJSON_GetObjectItem(job, "kind")->valuestring);
+        bool queued = strcmp(state, "queued") == 0;
+        cJSON_Delete(job);
+        if (!found || !queued)
+                return -EALREADY;
+        k = set_state(j->d->store, id, "cancelled", "cancelled", NULL, false, true);
+        if (k < 0)
+                return k;
+        rsd_daemon_emit(j->d, RSD_TOPIC_JOB, "job.state", state_event(id, kind, "cancelled", "cancelled", NULL));
+        rsd_daemon_status_changed(j->d);
+        return 0;
+}
+
+int rsd_jobs_running(rsd_jobs *j) {
+        uv_mutex_lock(&j->lock);
+        int n = j->running_id ? 1 : 0;
+        uv_mutex_unlock(&j->lock);
+        return n;
+}
+
+int rsd_jobs_queued(rsd_jobs *j) {
+        uv_mutex_lock(&j->lock);
+        int n = j->qlen;
+        uv_mutex_unlock(&j->lock);
+        return n;
+}

@@ -1,0 +1,51 @@
+/* Background jobs: a persistent queue in SQLite and one worker thread that runs them.
+ *
+ * The loop thread submits and cancels; the worker runs one job at a time with its own
+ * database connection, reports progress and notifications back to the loop through
+ * uv_async (the loop sends them to clients), and records the outcome. A job found
+ * 'running' at start-up was interrupted and is marked failed; 'queued' ones run again.
+ * (The issue on the job scheduler grows this into priorities, limits and more workers.) */
+#pragma once
+#include <cJSON.h>
+#include <stdbool.h>
+#include <stdint.h>
+
+#include "daemon/daemon.h"
+
+typedef struct rsd_jobs rsd_jobs;
+typedef struct rsd_job_ctx rsd_job_ctx;
+
+/* Runs on the worker thread. Returns 0 on success (after rsd_job_set_result), or a
+ * negative errno after rsd_job_fail (-ECANCELED when it noticed a cancel). */
+typedef int (*rsd_job_run_fn)(rsd_job_ctx *ctx);
+
+typedef struct rsd_job_kind {
+        const char *name;
+        rsd_job_run_fn run;
+} rsd_job_kind;
+
+int rsd_jobs_new(rsd_daemon *d, const rsd_job_kind *kinds, int n_kinds, rsd_jobs **ret);
+/* Cancels the running job, waits for the worker, frees. NULL-safe. */
+void rsd_jobs_free(rsd_jobs *j);
+/* Queues a job; takes params. */
+int rsd_jobs_submit(rsd_jobs *j, const char *kind, cJSON *params, int64_t scene_id, int64_t *ret_id);
+/* -ENOENT no such job, -EALREADY it has ended. */
+int rsd_jobs_cancel(rsd_jobs *j, int64_t id);
+int rsd_jobs_running(rsd_jobs *j);
+int rsd_jobs_queued(rsd_jobs *j);
+
+/* JSON views (loop thread). */
+int rsd_jobs_get_json(rsd_jobs *j, int64_t id, cJSON **ret);
+int rsd_jobs_list_json(rsd_jobs *j, const char *state, int limit, cJSON **ret);
+
+/* For run functions, on the worker thread. */
+rsd_store *rsd_job_store(rsd_job_ctx *c);
+const cJSON *rsd_job_params(rsd_job_ctx *c);
+int64_t rsd_job_id(rsd_job_ctx *c);
+bool rsd_job_cancelled(rsd_job_ctx *c);
+/* Throttled to about ten notifications a second; fraction in [0, 1]. */
+void rsd_job_progress(rsd_job_ctx *c, double fraction, const char *stage, int64_t scene_id);
+int rsd_job_fail(rsd_job_ctx *c, int err, const char *fmt, ...) __attribute__((format(printf, 3, 4)));
+void rsd_job_set_result(rsd_job_ctx *c, cJSON *result);   /* takes it */
+/* Queues a notification for the loop to send (e.g. scene.state); takes params. */
+void rsd_job_emit(rsd_job_ctx *c, unsigned topic, const char *method, cJSON *params);

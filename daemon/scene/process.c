@@ -1,0 +1,488 @@
+#include "daemon/scene/process.h"
+
+#include <errno.h>
+#include <math.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+
+#include "common/log.h"
+#include "common/util.h"
+#include "daemon/consolidate/consolidate.h"
+#include "daemon/image/image.h"
+
+/* ---- stored consolidation results ---- */
+
+static int blob_copy(sqlite3_stmt *st, int col, size_t want, void **ret) {
+        size_t n = (size_t)sqlite3_column_bytes(st, col);
+        if (want && n != want)
+                return -EBADMSG;
+        void *p = malloc(n ? n : 1);
+        if (!p)
+                return -ENOMEM;
+        if (n)
+                memcpy(p, sqlite3_column_blob(st, col), n);
+        *ret = p;
+        return (int)0;
+}
+
+void rsd_scene_gt_free(rsd_scene_gt *g) {
+        free(g->proxy_gt);
+        free(g->median);
+        free(g->valid_count);
+        free(g->pixel_class);
+        free(g->closed_mask);
+        free(g->color_median_png);
+        cJSON_Delete(g->summary);
+        cJSON_Delete(g->params);
+        memset(g, 0, sizeof(*g));
+}
+
+int rsd_scene_gt_load(rsd_store *s, int64_t scene_id, rsd_scene_gt *g) {
+        memset(g, 0, sizeof(*g));
+        sqlite3_stmt *st;
+        int rc = sqlite3_prepare_v2(rsd_store_db(s), "SELECT width, height, proxy_gt, median, valid_count, "
+                                    "pixel_class, closed_mask, color_median, summary, params FROM scene_gt "
+                                    "WHERE scene_id = ?1", -1, &st, NULL);
+        if (rc != SQLITE_OK)
+                return rsd_store_fail(s, rc);
+        sqlite3_bind_int64(st, 1, scene_id);
+        rc = sqlite3_step(st);
+        int r = 0;
+        if (rc != SQLITE_ROW) {
+                r = rc == SQLITE_DONE ? -ENOENT : rsd_store_fail(s, rc);
+                sqlite3_finalize(st);
+                return r;
+        }
+        g->width = sqlite3_column_int(st, 0);
+        g->height = sqlite3_column_int(st, 1);
+        size_t n = (size_t)g->width * g->height;
+        if ((r = blob_copy(st, 2, n * 4, (void **)&g->proxy_gt)) < 0 ||
+            (r = blob_copy(st, 3, n * 4, (void **)&g->median)) < 0 ||
+            (r = blob_copy(st, 4, n * 2, (void **)&g->valid_count)) < 0 ||
+            (r = blob_copy(st, 5, n, (void **)&g->pixel_class)) < 0 ||
+            (r = blob_copy(st, 6, n, (void **)&g->closed_mask)) < 0)
+                goto out;
+        if (sqlite3_column_type(st, 7) != SQLITE_NULL) {
+                g->color_median_len = (size_t)sqlite3_column_bytes(st, 7);
+                if ((r = blob_copy(st, 7, 0, &g->color_median_png)) < 0)
+                        goto out;
+        }
+        g->summary = cJSON_Parse((const char *)sqlite3_column_text(st, 8));
+        g->params = cJSON_Parse((const char *)sqlite3_column_text(st, 9));
+out:
+        sqlite3_finalize(st);
+        if (r < 0)
+                rsd_scene_gt_free(g);
+        return r;
+}
+
+int rsd_scene_truth_save(rsd_store *s, int64_t scene_id, int w, int h, const float *depth_m) {
+        sqlite3_stmt *st;
+        int rc = sqlite3_prepare_v2(rsd_store_db(s), "INSERT OR REPLACE INTO scene_truth (scene_id, width, "
+                                    "height, depth) VALUES (?1, ?2, ?3, ?4)", -1, &st, NULL);
+        if (rc != SQLITE_OK)
+                return rsd_store_fail(s, rc);
+        sqlite3_bind_int64(st, 1, scene_id);
+        sqlite3_bind_int(st, 2, w);
+        sqlite3_bind_int(st, 3, h);
+        sqlite3_bind_blob64(st, 4, depth_m, (sqlite3_uint64)w * h * 4, SQLITE_STATIC);
+        rc = sqlite3_step(st);
+        sqlite3_finalize(st);
+        return rc == SQLITE_DONE ? 0 : rsd_store_fail(s, rc);
+}
+
+int rsd_scene_truth_load(rsd_store *s, int64_t scene_id, int *ret_w, int *ret_h, float **ret) {
+        sqlite3_stmt *st;
+        int rc = sqlite3_prepare_v2(rsd_store_db(s), "SELECT width, height, depth FROM scene_truth WHERE "
+                                    "scene_id = ?1", -1, &st, NULL);
+        if (rc != SQLITE_OK)
+                return rsd_store_fail(s, rc);
+        sqlite3_bind_int64(st, 1, scene_id);
+        rc = sqlite3_step(st);
+        int r;
+        if (rc == SQLITE_ROW) {
+                *ret_w = sqlite3_column_int(st, 0);
+                *ret_h = sqlite3_column_int(st, 1);
+                r = blob_copy(st, 2, (size_t)*ret_w * *ret_h * 4, (void **)ret);
+        } else
+                r = rc == SQLITE_DONE ? -ENOENT : rsd_store_fail(s, rc);
+        sqlite3_finalize(st);
+        return r;
+}
+
+int rsd_scene_frame_decode(rsd_store *s, int64_t scene_id, int index, int width, int height,
+                           uint16_t **ret_depth, uint8_t **ret_color) {
+        rsd_frame_blobs b;
+        int k = rsd_store_frame_get(s, scene_id, index, &b);
+        if (k < 0)
+                return k;
+        int w, h, ch, bits;
+        void *depth = NULL, *color = NULL;
+        k = rsd_png_decode(b.depth_png, b.depth_len, &w, &h, &ch, &bits, &depth);
+        if (k == 0 && (w != width || h != height || ch != 1 || bits != 16))
+                k = -EBADMSG;
+        if (k == 0 && b.color_png) {
+                k = rsd_png_decode(b.color_png, b.color_len, &w, &h, &ch, &bits, &color);
+                if (k == 0 && (w != width || h != height || ch != 3 || bits != 8))
+                        k = -EBADMSG;
+        }
+        rsd_frame_blobs_free(&b);
+        if (k < 0) {
+                free(depth);
+                free(color);
+                return k;
+        }
+        *ret_depth = depth;
+        *ret_color = color;
+        return 0;
+}
+
+/* ---- the process job ---- */
+
+typedef struct scene_meta {
+        int width, height, n_frames;
+        double depth_scale;
+        char state[16];
+} scene_meta;
+
+static int load_meta(rsd_store *s, int64_t id, scene_meta *m) {
+        sqlite3_stmt *st;
+        int rc = sqlite3_prepare_v2(rsd_store_db(s), "SELECT width, height, depth_scale, state, "
+                                    "(SELECT count(*) FROM frames WHERE scene_id = ?1) FROM scenes WHERE id = ?1",
+                                    -1, &st, NULL);
+        if (rc != SQLITE_OK)
+                return rsd_store_fail(s, rc);
+        sqlite3_bind_int64(st, 1, id);
+        rc = sqlite3_step(st);
+        int r = rc == SQLITE_ROW ? 0 : rc == SQLITE_DONE ? -ENOENT : rsd_store_fail(s, rc);
+        if (r == 0) {
+                m->width = sqlite3_column_int(st, 0);
+                m->height = sqlite3_column_int(st, 1);
+                m->depth_scale = sqlite3_column_double(st, 2);
+                snprintf(m->state, sizeof(m->state), "%s", (const char *)sqlite3_column_text(st, 3));
+                m->n_frames = sqlite3_column_int(st, 4);
+        }
+        sqlite3_finalize(st);
+        return r;
+}
+
+typedef struct progress_map {
+        rsd_job_ctx *c;
+        int64_t scene_id;
+        double base, span;   /* this scene's share of the job */
+        char stage[96];
+} progress_map;
+
+static int on_progress(double fraction, const char *stage, void *user) {
+        progress_map *p = user;
+        char buf[128];
+        snprintf(buf, sizeof(buf), "scene %lld: %s", (long long)p->scene_id, stage);
+        /* decoding took the first 30% of the scene's share */
+        rsd_job_progress(p->c, p->base + p->span * (0.3 + 0.65 * fraction), buf, p->scene_id);
+        return rsd_job_cancelled(p->c) ? 1 : 0;
+}
+
+static double param_num(const cJSON *params, const char *name, double def) {
+        const cJSON *v = cJSON_GetObjectItemCaseSensitive(params, name);
+        return cJSON_IsNumber(v) ? v->valuedouble : def;
+}
+
+static cJSON *params_json(const rsd_consolidate_params *p, int max_frames) {
+        cJSON *o = cJSON_CreateObject();
+        cJSON_AddNumberToObject(o, "motion_threshold", p->motion_threshold);
+        cJSON_AddNumberToObject(o, "motion_max_fraction", p->motion_max_fraction);
+        cJSON_AddNumberToObject(o, "min_kept", p->scene_min_kept);
+        cJSON_AddNumberToObject(o, "ref_frames", p->scene_ref_frames);
+        cJSON_AddNumberToObject(o, "close_diameter", p->close_diameter);
+        cJSON_AddNumberToObject(o, "final_median_ksize", p->final_median_ksize);
+        cJSON_AddNumberToObject(o, "max_depth_m", p->max_depth_m);
+        cJSON_AddNumberToObject(o, "noise_scale_m", p->noise_scale_m);
+        if (max_frames > 0)
+                cJSON_AddNumberToObject(o, "max_frames", max_frames);
+        else
+                cJSON_AddNullToObject(o, "max_frames");
+        return o;
+}
+
+static int save_result(rsd_store *s, int64_t id, const scene_meta *m, const rsd_consolidate_result *res,
+                       const rsd_consolidate_params *p, int max_frames, const char *state, const char *reason,
+                       cJSON *summary) {
+        size_t n = (size_t)m->width * m->height;
+        uint8_t *color_png = NULL;
+        size_t color_len = 0;
+        if (res->color_median &&
+            rsd_png_encode_rgb8(res->color_median, m->width, m->height, 1, &color_png, &color_len) < 0)
+                color_png = NULL;
+        char now[32];
+        rsd_format_iso8601(rsd_wall_time(), now, sizeof(now));
+        char *params_text = NULL, *summary_text = cJSON_PrintUnformatted(summary);
+        cJSON *pj = params_json(p, max_frames);
+        params_text = cJSON_PrintUnformatted(pj);
+        cJSON_Delete(pj);
+        sqlite3 *db = rsd_store_db(s);
+        sqlite3_stmt *st = NULL;
+        int rc = SQLITE_OK;
+        int r = rsd_store_begin(s);
+        if (r < 0)
+                goto out;
+        rc = sqlite3_prepare_v2(db, "UPDATE frames SET motion_score = ?3, rejected = ?4, reject_reason = ?5 "
+                                "WHERE scene_id = ?1 AND idx = ?2", -1, &st, NULL);
+        if (rc != SQLITE_OK)
+                goto fail;
+        for (int i = 0; i < m->n_frames; i++) {
+                sqlite3_reset(st);
+                sqlite3_bind_int64(st, 1, id);
+                sqlite3_bind_int(st, 2, i);
+                if (i < res->n_frames) {
+                        const rsd_frame_score *f = &res->frames[i];
+                        sqlite3_bind_double(st, 3, f->motion_fraction);
+                        sqlite3_bind_int(st, 4, f->verdict != RSD_FRAME_KEPT);
+                        if (f->verdict != RSD_FRAME_KEPT)
+                                sqlite3_bind_text(st, 5, rsd_frame_verdict_to_string(f->verdict), -1, SQLITE_STATIC);
+                        else
+                                sqlite3_bind_null(st, 5);
+                } else {   /* beyond max_frames: not considered */
+                        sqlite3_bind_null(st, 3);
+                        sqlite3_bind_null(st, 4);
+                        sqlite3_bind_null(st, 5);
+                }
+                rc = sqlite3_step(st);
+                if (rc != SQLITE_DONE)
+                        goto fail;
+        }
+        sqlite3_finalize(st);
+        st = NULL;
+        if (res->complete) {
+                rc = sqlite3_prepare_v2(db, "INSERT OR REPLACE INTO scene_gt (scene_id, width, height, proxy_gt, "
+                                        "median, valid_count, pixel_class, closed_mask, color_median, params, "
+                                        "summary, processed_at) VALUES (?1,?2,?3,?4,?5,?6,?7,?8,?9,?10,?11,?12)",
+                                        -1, &st, NULL);
+                if (rc != SQLITE_OK)
+                        goto fail;
+                sqlite3_bind_int64(st, 1, id);
+                sqlite3_bind_int(st, 2, m->width);
+                sqlite3_bind_int(st, 3, m->height);
+                sqlite3_bind_blob64(st, 4, res->proxy_gt, n * 4, SQLITE_STATIC);
+                sqlite3_bind_blob64(st, 5, res->median, n * 4, SQLITE_STATIC);
+                sqlite3_bind_blob64(st, 6, res->valid_count, n * 2, SQLITE_STATIC);
+                sqlite3_bind_blob64(st, 7, res->pixel_class, n, SQLITE_STATIC);
+                sqlite3_bind_blob64(st, 8, res->closed_mask, n, SQLITE_STATIC);
+                if (color_png)
+                        sqlite3_bind_blob64(st, 9, color_png, color_len, SQLITE_STATIC);
+                else
+                        sqlite3_bind_null(st, 9);
+                sqlite3_bind_text(st, 10, params_text, -1, SQLITE_STATIC);
+                sqlite3_bind_text(st, 11, summary_text, -1, SQLITE_STATIC);
+                sqlite3_bind_text(st, 12, now, -1, SQLITE_STATIC);
+        } else {
+                rc = sqlite3_prepare_v2(db, "DELETE FROM scene_gt WHERE scene_id = ?1", -1, &st, NULL);
+                if (rc != SQLITE_OK)
+                        goto fail;
+                sqlite3_bind_int64(st, 1, id);
+        }
+        rc = sqlite3_step(st);
+        sqlite3_finalize(st);
+        st = NULL;
+        if (rc != SQLITE_DONE)
+                goto fail;
+        rc = sqlite3_prepare_v2(db, "UPDATE scenes SET state = ?2, reason = ?3 WHERE id = ?1", -1, &st, NULL);
+        if (rc != SQLITE_OK)
+                goto fail;
+        sqlite3_bind_int64(st, 1, id);
+        sqlite3_bind_text(st, 2, state, -1, SQLITE_STATIC);
+        if (reason)
+                sqlite3_bind_text(st, 3, reason, -1, SQLITE_TRANSIENT);
+        else
+                sqlite3_bind_null(st, 3);
+        rc = sqlite3_step(st);
+        sqlite3_finalize(st);
+        st = NULL;
+        if (rc != SQLITE_DONE)
+                goto fail;
+        r = rsd_store_commit(s);
+        goto out;
+fail:
+        sqlite3_finalize(st);
+        r = rsd_store_fail(s, rc);
+out:
+        free(color_png);
+        free(params_text);
+        free(summary_text);
+        return r;
+}
+
+static cJSON *summary_json(const rsd_consolidate_result *res, const uint16_t *const *depth, int n_frames,
+                           size_t n_px) {
+        cJSON *o = cJSON_CreateObject();
+        int rejected = res->n_frames - res->n_kept;
+        cJSON_AddNumberToObject(o, "frames", res->n_frames);
+        cJSON_AddNumberToObject(o, "kept", res->n_kept);
+        cJSON_AddNumberToObject(o, "rejected", rejected);
+        cJSON_AddStringToObject(o, "verdict", rsd_scene_verdict_to_string(res->scene));
+        double raw = 0;
+        for (int i = 0; i < n_frames; i++) {
+                size_t nz = 0;
+                for (size_t k = 0; k < n_px; k++)
+                        nz += depth[i][k] != 0;
+                raw += (double)nz / n_px;
+        }
+        cJSON_AddNumberToObject(o, "raw_fill", n_frames ? raw / n_frames : 0);
+        if (res->complete) {
+                size_t med = 0, gt = 0;
+                for (size_t k = 0; k < n_px; k++) {
+                        med += res->median[k] > 0;
+                        gt += res->proxy_gt[k] > 0;
+                }
+                cJSON_AddNumberToObject(o, "median_fill", (double)med / n_px);
+                cJSON_AddNumberToObject(o, "gt_fill", (double)gt / n_px);
+                cJSON_AddNumberToObject(o, "measured", (double)res->n_measured);
+                cJSON_AddNumberToObject(o, "filled", (double)res->n_filled);
+                cJSON_AddNumberToObject(o, "holes", (double)res->n_holes);
+                double rms = 0;
+                int nk = 0;
+                for (int i = 0; i < res->n_frames; i++)
+                        if (res->frames[i].verdict == RSD_FRAME_KEPT) {
+                                rms += res->frames[i].noise.rms_m;
+                                nk++;
+                        }
+                cJSON_AddNumberToObject(o, "noise_rms_m", nk ? rms / nk : 0);
+        }
+        cJSON *t = cJSON_AddObjectToObject(o, "stage_ms");
+        for (int s = 0; s < _RSD_STAGE_MAX; s++)
+                cJSON_AddNumberToObject(t, rsd_consolidate_stage_to_string(s), res->stage_usec[s] / 1000.0);
+        return o;
+}
+
+static void emit_scene_state(rsd_job_ctx *c, int64_t id, const char *state, const char *reason) {
+        cJSON *p = cJSON_CreateObject();
+        cJSON_AddNumberToObject(p, "scene_id", (double)id);
+        cJSON_AddStringToObject(p, "state", state);
+        if (reason)
+                cJSON_AddStringToObject(p, "reason", reason);
+        else
+                cJSON_AddNullToObject(p, "reason");
+        rsd_job_emit(c, RSD_TOPIC_SCENE, "scene.state", p);
+}
+
+static int process_scene(rsd_job_ctx *c, int64_t id, double base, double span, cJSON *results) {
+        rsd_store *s = rsd_job_store(c);
+        const cJSON *params = rsd_job_params(c);
+        scene_meta m;
+        int k = load_meta(s, id, &m);
+        if (k == -ENOENT)
+                return rsd_job_fail(c, k, "scene %lld no longer exists", (long long)id);
+        if (k < 0)
+                return rsd_job_fail(c, k, "scene %lld: cannot read it: %s", (long long)id, rsd_store_errmsg(s));
+        if (strcmp(m.state, "complete") != 0 && strcmp(m.state, "rejected") != 0)
+                return rsd_job_fail(c, -EINVAL, "scene %lld is %s; only complete or rejected scenes are processed",
+                                    (long long)id, m.state);
+        int max_frames = (int)param_num(params, "max_frames", 0);
+        int n = max_frames > 0 && max_frames < m.n_frames ? max_frames : m.n_frames;
+        if (n < 1)
+                return rsd_job_fail(c, -EINVAL, "scene %lld has no frames", (long long)id);
+
+        rsd_consolidate_params p;
+        rsd_consolidate_params_init(&p);
+        p.motion_threshold = param_num(params, "motion_threshold", p.motion_threshold);
+        p.motion_max_fraction = param_num(params, "motion_max_fraction", p.motion_max_fraction);
+        p.scene_min_kept = (int)param_num(params, "min_kept", p.scene_min_kept);
+        p.close_diameter = (int)param_num(params, "close_diameter", p.close_diameter);
+        if (rsd_consolidate_params_check(&p) < 0)
+                return rsd_job_fail(c, -EINVAL, "invalid consolidation parameters");
+
+        uint16_t **depth = calloc((size_t)n, sizeof(*depth));
+        uint8_t **color = calloc((size_t)n, sizeof(*color));
+        rsd_consolidate_result res = {0};
+        int r = 0;
+        bool have_color = true;
+        if (!depth || !color) {
+                r = rsd_job_fail(c, -ENOMEM, "out of memory");
+                goto out;
+        }
+        char stage[64];
+        snprintf(stage, sizeof(stage), "scene %lld: decoding", (long long)id);
+        for (int i = 0; i < n; i++) {
+                k = rsd_scene_frame_decode(s, id, i, m.width, m.height, &depth[i], &color[i]);
+                if (k < 0) {
+                        r = rsd_job_fail(c, k, "scene %lld: frame %d cannot be read: %s", (long long)id, i,
+                                         k == -ENOENT ? "missing" : strerror(-k));
+                        goto out;
+                }
+                have_color &= color[i] != NULL;
+                rsd_job_progress(c, base + span * 0.3 * (i + 1) / n, stage, id);
+                if (rsd_job_cancelled(c)) {
+                        r = rsd_job_fail(c, -ECANCELED, "cancelled");
+                        goto out;
+                }
+        }
+        rsd_consolidate_input in = {
+                .width = m.width, .height = m.height, .n_frames = n,
+                .depth = (const uint16_t *const *)depth,
+                .color = have_color ? (const uint8_t *const *)color : NULL,
+                .depth_scale = m.depth_scale,
+        };
+        progress_map pm = {.c = c, .scene_id = id, .base = base, .span = span};
+        k = rsd_consolidate(&in, &p, &res, on_progress, NULL, &pm);
+        if (k == -ECANCELED) {
+                r = rsd_job_fail(c, k, "cancelled");
+                goto out;
+        }
+        if (k < 0) {
+                r = rsd_job_fail(c, k, "scene %lld: consolidation failed: %s", (long long)id, strerror(-k));
+                goto out;
+        }
+        const char *state = res.scene == RSD_SCENE_OK ? "complete" : "rejected";
+        char reason[160] = "";
+        if (res.scene != RSD_SCENE_OK)
+                snprintf(reason, sizeof(reason), "too few frames kept: %d of %d (motion or lighting changes)",
+                         res.n_kept, n);
+        cJSON *summary = summary_json(&res, in.depth, n, (size_t)m.width * m.height);
+        k = save_result(s, id, &m, &res, &p, max_frames, state, reason[0] ? reason : NULL, summary);
+        if (k < 0) {
+                cJSON_Delete(summary);
+                r = rsd_job_fail(c, k, "scene %lld: cannot store the result: %s", (long long)id, rsd_store_errmsg(s));
+                goto out;
+        }
+        emit_scene_state(c, id, state, reason[0] ? reason : NULL);
+        cJSON *e = cJSON_CreateObject();
+        cJSON_AddNumberToObject(e, "scene_id", (double)id);
+        cJSON_AddStringToObject(e, "state", state);
+        cJSON_AddNumberToObject(e, "kept", res.n_kept);
+        cJSON_AddNumberToObject(e, "rejected", res.n_frames - res.n_kept);
+        const cJSON *gt_fill = cJSON_GetObjectItem(summary, "gt_fill");
+        cJSON_AddNumberToObject(e, "gt_fill", cJSON_IsNumber(gt_fill) ? gt_fill->valuedouble : 0);
+        cJSON_AddItemToArray(results, e);
+        cJSON_Delete(summary);
+out:
+        for (int i = 0; depth && i < n; i++)
+                free(depth[i]);
+        for (int i = 0; color && i < n; i++)
+                free(color[i]);
+        free(depth);
+        free(color);
+        rsd_consolidate_result_free(&res);
+        return r;
+}
+
+int rsd_process_run(rsd_job_ctx *c) {
+        const cJSON *ids = cJSON_GetObjectItemCaseSensitive(rsd_job_params(c), "scenes");
+        int n = cJSON_GetArraySize(ids);
+        cJSON *result = cJSON_CreateObject();
+        cJSON *arr = cJSON_AddArrayToObject(result, "scenes");
+        int i = 0, r = 0;
+        const cJSON *v;
+        cJSON_ArrayForEach(v, ids) {
+                r = process_scene(c, (int64_t)v->valuedouble, (double)i / n, 1.0 / n, arr);
+                if (r < 0)
+                        break;
+                i++;
+        }
+        if (r < 0) {
+                cJSON_Delete(result);
+                return r;
+        }
+        rsd_job_progress(c, 1.0, "done", 0);
+        rsd_job_set_result(c, result);
+        return 0;
+}
