@@ -242,6 +242,8 @@ static int print_job(const cJSON *job) {
         if (res && !cJSON_IsNull(res)) {
                 char summary[512];
                 kv_print(stdout, w, "Result", "%s", job_result_summary(res, summary, sizeof(summary)));
+                if (json_str(res, "note"))
+                        kv_print(stdout, w, "Note", "%s", json_str(res, "note"));
                 const cJSON *scenes = cJSON_GetObjectItemCaseSensitive(res, "scenes");
                 if (cJSON_GetArraySize(scenes) > 1) {
                         putchar('\n');

@@ -1463,7 +1463,8 @@ static void print_event(const rpc_msg *m) {
                 const char *kind = json_str(p, "kind"), *stage = json_str(p, "stage");
                 int64_t sid = json_int(p, "scene_id", -1);
                 char sc[48] = "";
-                if (sid > 0)
+                /* The stage usually names the scene already ("scene 7: depth-median"). */
+                if (sid > 0 && !(stage && strncmp(stage, "scene ", 6) == 0))
                         snprintf(sc, sizeof(sc), ", scene %" PRId64, sid);
                 snprintf(line, sizeof(line), "job %" PRId64 " (%s): %s%s%s%s", json_int(p, "job_id", -1),
                          kind ? kind : "?", fmt_percent(prog, 0, b, sizeof(b)), sc, stage ? ", " : "",

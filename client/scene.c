@@ -253,6 +253,34 @@ static void kv_print_wrapped(int w, const char *key, const char *list) {
         free(e);
 }
 
+/* Frames with a verdict (rejected true or false) and of those rejected. */
+static void count_verdicts(const cJSON *frames, int64_t *ret_decided, int64_t *ret_rejected) {
+        const cJSON *fr;
+        *ret_decided = *ret_rejected = 0;
+        cJSON_ArrayForEach(fr, frames) {
+                const cJSON *rj = cJSON_GetObjectItemCaseSensitive(fr, "rejected");
+                if (cJSON_IsBool(rj)) {
+                        (*ret_decided)++;
+                        *ret_rejected += cJSON_IsTrue(rj);
+                }
+        }
+}
+
+/* A scene the consolidation rejected carries no "processing" (no ground truth was made),
+ * only the verdict of each frame: those are shown. */
+static int print_verdicts_only(const cJSON *frames) {
+        const int w = 11;
+        int64_t decided, rejected;
+        count_verdicts(frames, &decided, &rejected);
+        printf("\nConsolidation:\n");
+        kv_print(stdout, w, "Verdict", "no ground truth (see reason)");
+        kv_print(stdout, w, "Frames", "%" PRId64 " kept, %" PRId64 " rejected of %" PRId64 " processed",
+                 decided - rejected, rejected, decided);
+        if (rejected > 0 && print_rejected(frames, w) < 0)
+                return -ENOMEM;
+        return 0;
+}
+
 /* The consolidation of a processed scene (scene.get's "processing"), for people. */
 static int print_consolidation(const cJSON *scene, const cJSON *pr) {
         const int w = 11;
@@ -377,6 +405,7 @@ finish:
 
 static int print_scene_full(const cJSON *scene, bool with_frames) {
         const cJSON *it, *frames = NULL, *processing = NULL;
+        bool unprocessed = false;
         cJSON_ArrayForEach(it, scene) {
                 const char *k = it->string ? it->string : "";
                 if (strcmp(k, "frames") == 0 && cJSON_IsArray(it)) {
@@ -388,11 +417,18 @@ static int print_scene_full(const cJSON *scene, bool with_frames) {
                 } else if (strcmp(k, "processing") == 0 && cJSON_IsObject(it))
                         processing = it;   /* a section of its own */
                 else if (strcmp(k, "processing") == 0 && cJSON_IsNull(it))
-                        printf("processing: - (not processed)\n");
+                        unprocessed = true;   /* below, once the frames are known */
                 else
                         print_field(it, "");
         }
+        int64_t decided = 0, rejected = 0;
+        if (frames)
+                count_verdicts(frames, &decided, &rejected);
+        if (unprocessed && decided == 0)
+                printf("processing: - (not processed)\n");
         if (processing && print_consolidation(scene, processing) < 0)
+                return -ENOMEM;
+        if (unprocessed && decided > 0 && print_verdicts_only(frames) < 0)
                 return -ENOMEM;
         if (with_frames) {
                 if (frames)

@@ -261,6 +261,39 @@ class Consolidation(RsdTestCase):
                 c.call("scene.import", params)
             self.assertEqual(e.exception.code, code, params)
 
+    def test_import_thesis_layout(self):
+        d = self.start_daemon()
+        c = self.client(d)
+        c.call("events.subscribe")
+        np = rsdtest.np
+        from PIL import Image
+        root = os.path.join(d.dir, "depths_vid_0001")
+        os.makedirs(os.path.join(root, "depths"))
+        os.makedirs(os.path.join(root, "images"))
+        rng = np.random.default_rng(3)
+        for i in range(3):
+            depth = (1500 + rng.normal(0, 5, (48, 64))).astype(np.uint16)
+            depth[:, :4] = 0
+            np.save(os.path.join(root, "depths", "raw_%04d.npy" % i), depth)
+            Image.fromarray(np.full((48, 64, 3), 90 + i, np.uint8)).save(os.path.join(root, "images", "color_%04d.jpg" % i))
+        job, _ = self.wait_job(c, c.call("scene.import", {"path": root, "label": "thesis"})["job_id"])
+        self.assertEqual(job["state"], "done", job)
+        self.assertEqual(job["result"]["format"], "thesis")
+        s = c.call("scene.get", {"id": job["result"]["scene_id"]})
+        self.assertEqual((s["frames_stored"], s["width"], s["height"], s["source"]), (3, 64, 48, "import:thesis"))
+        depth = attachment_array(*c.call_with_attachments("scene.frame", {"id": s["id"], "index": 2})[1][0])
+        self.assertTrue((depth == np.load(os.path.join(root, "depths", "raw_0002.npy"))).all())
+        # a frame of another size is refused, naming it
+        np.save(os.path.join(root, "depths", "raw_0003.npy"), np.zeros((10, 10), np.uint16))
+        job, _ = self.wait_job(c, c.call("scene.import", {"path": root})["job_id"])
+        self.assertEqual(job["state"], "failed")
+        self.assertIn("raw_0003.npy", job["error"])
+        # 8-bit "depth"
+        np.save(os.path.join(root, "depths", "raw_0003.npy"), np.zeros((48, 64), np.uint8))
+        job, _ = self.wait_job(c, c.call("scene.import", {"path": root})["job_id"])
+        self.assertEqual(job["state"], "failed")
+        self.assertIn("uint16", job["error"])
+
     def assertCtl(self, res, rc):
         self.assertEqual(res.rc, rc, repr(res))
         return res

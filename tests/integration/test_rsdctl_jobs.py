@@ -299,6 +299,16 @@ class Jobs(RsdTestCase):
                              "%s/ written with --no-noise" % sub)
         res = self.ctl("scene", "export", self.sid, out2, "--no-noise", "--noise-png")
         self.assertEqual(res.rc, 3, repr(res))
+        # --noise-png adds the thesis's 8-bit noise images
+        out3 = os.path.join(self.daemon.dir, "export-noisepng")
+        res = self.assertCtl(self.ctl("scene", "export", self.sid, out3, "--noise-png", json_out=True))
+        self.assertEqual((res.json["dir"], res.json["frames"]), (out3, FRAMES), repr(res))
+        have = set(os.listdir(os.path.join(out3, "noise")))
+        self.assertEqual([i for i in kept if "%06d.png" % i not in have], [], "noise/ lacks kept frames")
+        with open(os.path.join(out3, "noise", "%06d.png" % kept[0]), "rb") as f:
+            self.assertEqual(png_header(f.read())[:3], (W, H, 8))
+        shutil.rmtree(out3, ignore_errors=True)
+        shutil.rmtree(out2, ignore_errors=True)
 
     # ------------------------------------------------------------ scene import
     def import_scene(self, path, *extra):
@@ -419,8 +429,9 @@ class Jobs(RsdTestCase):
 
     def test_monitor_shows_job_events(self):
         mon = subprocess.Popen([rsdtest.RSDCTL, "--socket", self.daemon.sock, "monitor", "job"],
-                               stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                               stdin=subprocess.DEVNULL, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL,
                                text=True, preexec_fn=rsdtest._child_setup)
+        self.addCleanup(mon.stdout.close)
         self.addCleanup(lambda: mon.poll() is None and (mon.kill(), mon.wait()))
         lines = []
         reader = threading.Thread(target=lambda: lines.extend(mon.stdout), daemon=True)
