@@ -42,38 +42,36 @@ static void fmt_number(double d, char *buf, size_t n) {
 }
 
 static void print_field(const cJSON *it, const char *prefix) {
-        {
-                char key[256], num[64], size[32];
-                snprintf(key, sizeof(key), "%s%s", prefix, it->string ? it->string : "?");
-                if (cJSON_IsObject(it)) {
-                        char sub[260];
-                        snprintf(sub, sizeof(sub), "%s.", key);
-                        print_fields(it, sub);
-                        return;
-                }
-                char *ek = str_escape(key);
-                if (cJSON_IsString(it)) {
-                        char *e = str_escape(it->valuestring);
-                        printf("%s: %s\n", ek, e ? e : "");
-                        free(e);
-                } else if (cJSON_IsNumber(it)) {
-                        fmt_number(it->valuedouble, num, sizeof(num));
-                        if (strcmp(key, "bytes") == 0 && it->valuedouble >= 1024)
-                                printf("%s: %s (%s)\n", ek, num, fmt_size((uint64_t)it->valuedouble, size, sizeof(size)));
-                        else
-                                printf("%s: %s\n", ek, num);
-                } else if (cJSON_IsBool(it))
-                        printf("%s: %s\n", ek, cJSON_IsTrue(it) ? "yes" : "no");
-                else if (cJSON_IsNull(it))
-                        printf("%s: -\n", ek);
-                else {
-                        char *s = cJSON_PrintUnformatted(it), *e = str_escape(s);
-                        printf("%s: %s\n", ek, e ? e : "");
-                        free(e);
-                        free(s);
-                }
-                free(ek);
+        char key[256], num[64], size[32];
+        snprintf(key, sizeof(key), "%s%s", prefix, it->string ? it->string : "?");
+        if (cJSON_IsObject(it)) {
+                char sub[260];
+                snprintf(sub, sizeof(sub), "%s.", key);
+                print_fields(it, sub);
+                return;
         }
+        char *ek = str_escape(key);
+        if (cJSON_IsString(it)) {
+                char *e = str_escape(it->valuestring);
+                printf("%s: %s\n", ek, e ? e : "");
+                free(e);
+        } else if (cJSON_IsNumber(it)) {
+                fmt_number(it->valuedouble, num, sizeof(num));
+                if (strcmp(key, "bytes") == 0 && it->valuedouble >= 1024)
+                        printf("%s: %s (%s)\n", ek, num, fmt_size((uint64_t)it->valuedouble, size, sizeof(size)));
+                else
+                        printf("%s: %s\n", ek, num);
+        } else if (cJSON_IsBool(it))
+                printf("%s: %s\n", ek, cJSON_IsTrue(it) ? "yes" : "no");
+        else if (cJSON_IsNull(it))
+                printf("%s: -\n", ek);
+        else {
+                char *s = cJSON_PrintUnformatted(it), *e = str_escape(s);
+                printf("%s: %s\n", ek, e ? e : "");
+                free(e);
+                free(s);
+        }
+        free(ek);
 }
 
 void print_fields(const cJSON *o, const char *prefix) {

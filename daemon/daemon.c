@@ -3,6 +3,7 @@
 
 #include <stdio.h>
 
+#include "daemon/jobs/jobs.h"
 #include "daemon/notify.h"
 #include "daemon/scene/recorder.h"
 
@@ -13,18 +14,31 @@ void rsd_daemon_emit(rsd_daemon *d, unsigned topic, const char *method, cJSON *p
         cJSON_Delete(m);
 }
 
+cJSON *rsd_scene_state_params(int64_t scene_id, const char *state, const char *reason) {
+        cJSON *p = cJSON_CreateObject();
+        if (!p)
+                return NULL;
+        cJSON_AddNumberToObject(p, "scene_id", (double)scene_id);
+        cJSON_AddStringToObject(p, "state", state);
+        if (reason)
+                cJSON_AddStringToObject(p, "reason", reason);
+        else
+                cJSON_AddNullToObject(p, "reason");
+        return p;
+}
+
 void rsd_daemon_status_changed(rsd_daemon *d) {
-        char buf[256], cam[96] = "no camera";
+        char buf[320], cam[96] = "no camera", rec[96] = "idle";
         rsd_camera_info info;
         if (d->camera && d->camera->ops->get_info(d->camera, &info) == 0)
                 snprintf(cam, sizeof(cam), "%s %s %s", info.model, info.serial,
                          d->camera->ops->is_attached(d->camera) ? "attached" : "detached");
         if (d->recorder)
-                snprintf(buf, sizeof(buf), "STATUS=camera: %s; recording scene %lld (%d/%d frames)", cam,
+                snprintf(rec, sizeof(rec), "recording scene %lld (%d/%d frames)",
                          (long long)rsd_recorder_scene_id(d->recorder), rsd_recorder_frames_done(d->recorder),
                          rsd_recorder_frames_total(d->recorder));
-        else
-                snprintf(buf, sizeof(buf), "STATUS=camera: %s; idle", cam);
+        snprintf(buf, sizeof(buf), "STATUS=camera: %s; %s; jobs: %d running, %d queued", cam, rec,
+                 d->jobs ? rsd_jobs_running(d->jobs) : 0, d->jobs ? rsd_jobs_queued(d->jobs) : 0);
         rsd_notify(buf);
 }
 

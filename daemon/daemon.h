@@ -48,6 +48,8 @@ typedef struct rsd_daemon {
 
 /* Sends a notification to every client subscribed to topic. Takes params. */
 void rsd_daemon_emit(rsd_daemon *d, unsigned topic, const char *method, cJSON *params);
+/* The params of a scene.state notification (reason may be NULL). */
+cJSON *rsd_scene_state_params(int64_t scene_id, const char *state, const char *reason);
 /* Re-sends systemd's STATUS= line after a state change. */
 void rsd_daemon_status_changed(rsd_daemon *d);
 /* Records the camera in the database (on attach), setting camera_db_id. */

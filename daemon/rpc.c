@@ -369,11 +369,7 @@ static int m_scene_delete(rsd_daemon *d, rsd_client *c, const cJSON *params, rsd
         if (k < 0)
                 return storage_error(d, r, k, "cannot delete the scene");
         log_info("scene %lld: deleted", (long long)id);
-        cJSON *p = cJSON_CreateObject();
-        cJSON_AddNumberToObject(p, "scene_id", (double)id);
-        cJSON_AddStringToObject(p, "state", "deleted");
-        cJSON_AddNullToObject(p, "reason");
-        rsd_daemon_emit(d, RSD_TOPIC_SCENE, "scene.state", p);
+        rsd_daemon_emit(d, RSD_TOPIC_SCENE, "scene.state", rsd_scene_state_params(id, "deleted", NULL));
         r->result = cJSON_CreateObject();
         cJSON_AddNumberToObject(r->result, "deleted", (double)id);
         return 0;
@@ -980,7 +976,7 @@ static const rsd_method methods[] = {
         {"scene.list",       m_scene_list,       {"label", "state", "limit", "offset"}},
         {"scene.get",        m_scene_get,        {"id"}},
         {"scene.delete",     m_scene_delete,     {"id"}},
-        {"scene.export",     m_scene_export,     {"id", "start", "count"}},
+        {"scene.export",     m_scene_export,     {"id", "start", "count", "noise", "noise_png"}},
         {"scene.frame",      m_scene_frame,      {"id", "index"}},
         {"scene.import",     m_scene_import,     {"path", "label", "format"}},
         {"scene.process",    m_scene_process,    {"id", "all", "motion_threshold", "motion_max_fraction", "min_kept",

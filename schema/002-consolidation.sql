@@ -22,6 +22,9 @@ CREATE INDEX jobs_state ON jobs(state);
 -- Where a scene came from: 'recorded', or 'import:export' / 'import:thesis' / 'import:bag'.
 ALTER TABLE scenes ADD COLUMN source TEXT NOT NULL DEFAULT 'recorded';
 ALTER TABLE scenes ADD COLUMN source_path TEXT;
+-- The last consolidation's summary (JSON: counts, fill rates, timings, parameters), also for a
+-- scene it rejected; NULL until processed.
+ALTER TABLE scenes ADD COLUMN processing TEXT;
 
 -- The consolidation's decision per frame (NULL until processed).
 ALTER TABLE frames ADD COLUMN motion_score REAL;

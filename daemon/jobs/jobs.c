@@ -117,6 +117,7 @@ static int set_state(rsd_store *s, int64_t id, const char *state, const char *er
                 "UPDATE jobs SET state = ?2, error = coalesce(?3, error), result = coalesce(?4, result), "
                 "started_at = CASE WHEN ?5 THEN ?7 ELSE started_at END, "
                 "finished_at = CASE WHEN ?6 THEN ?7 ELSE finished_at END, "
+                "stage = CASE WHEN ?6 THEN ?2 ELSE stage END, scene_id = coalesce(?8, scene_id), "
                 "progress = CASE WHEN ?2 = 'done' THEN 1 ELSE progress END WHERE id = ?1", -1, &st, NULL);
         if (rc != SQLITE_OK)
                 return rsd_store_fail(s, rc);
@@ -128,6 +129,12 @@ static int set_state(rsd_store *s, int64_t id, const char *state, const char *er
         sqlite3_bind_int(st, 5, started);
         sqlite3_bind_int(st, 6, finished);
         sqlite3_bind_text(st, 7, now, -1, SQLITE_TRANSIENT);
+        /* a job that made a scene (import) points at it */
+        const cJSON *sid = result ? cJSON_GetObjectItemCaseSensitive(result, "scene_id") : NULL;
+        if (cJSON_IsNumber(sid))
+                sqlite3_bind_int64(st, 8, (int64_t)sid->valuedouble);
+        else
+                sqlite3_bind_null(st, 8);
         rc = sqlite3_step(st);
         sqlite3_finalize(st);
         free(res);

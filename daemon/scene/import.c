@@ -665,11 +665,7 @@ int rsd_import_run(rsd_job_ctx *c) {
                 if (is.note[0])
                         cJSON_AddStringToObject(res, "note", is.note);
                 rsd_job_set_result(c, res);
-                cJSON *p = cJSON_CreateObject();
-                cJSON_AddNumberToObject(p, "scene_id", (double)id);
-                cJSON_AddStringToObject(p, "state", "complete");
-                cJSON_AddNullToObject(p, "reason");
-                rsd_job_emit(c, RSD_TOPIC_SCENE, "scene.state", p);
+                rsd_job_emit(c, RSD_TOPIC_SCENE, "scene.state", rsd_scene_state_params(id, "complete", NULL));
                 rsd_job_progress(c, 1.0, "done", id);
         }
         import_scene_free(&is);

@@ -219,7 +219,12 @@ static int save_result(rsd_store *s, int64_t id, const scene_meta *m, const rsd_
         char *params_text = NULL, *summary_text = cJSON_PrintUnformatted(summary);
         cJSON *pj = params_json(p, max_frames);
         params_text = cJSON_PrintUnformatted(pj);
-        cJSON_Delete(pj);
+        /* scene.get's "processing": the summary with when and how */
+        cJSON *full = cJSON_Duplicate(summary, 1);
+        cJSON_AddStringToObject(full, "processed_at", now);
+        cJSON_AddItemToObject(full, "params", pj);
+        char *processing_text = cJSON_PrintUnformatted(full);
+        cJSON_Delete(full);
         sqlite3 *db = rsd_store_db(s);
         sqlite3_stmt *st = NULL;
         int rc = SQLITE_OK;
@@ -286,7 +291,8 @@ static int save_result(rsd_store *s, int64_t id, const scene_meta *m, const rsd_
         st = NULL;
         if (rc != SQLITE_DONE)
                 goto fail;
-        rc = sqlite3_prepare_v2(db, "UPDATE scenes SET state = ?2, reason = ?3 WHERE id = ?1", -1, &st, NULL);
+        rc = sqlite3_prepare_v2(db, "UPDATE scenes SET state = ?2, reason = ?3, processing = ?4 WHERE id = ?1",
+                                -1, &st, NULL);
         if (rc != SQLITE_OK)
                 goto fail;
         sqlite3_bind_int64(st, 1, id);
@@ -295,6 +301,7 @@ static int save_result(rsd_store *s, int64_t id, const scene_meta *m, const rsd_
                 sqlite3_bind_text(st, 3, reason, -1, SQLITE_TRANSIENT);
         else
                 sqlite3_bind_null(st, 3);
+        sqlite3_bind_text(st, 4, processing_text, -1, SQLITE_STATIC);
         rc = sqlite3_step(st);
         sqlite3_finalize(st);
         st = NULL;
@@ -309,6 +316,7 @@ out:
         free(color_png);
         free(params_text);
         free(summary_text);
+        free(processing_text);
         return r;
 }
 
@@ -354,16 +362,6 @@ static cJSON *summary_json(const rsd_consolidate_result *res, const uint16_t *co
         return o;
 }
 
-static void emit_scene_state(rsd_job_ctx *c, int64_t id, const char *state, const char *reason) {
-        cJSON *p = cJSON_CreateObject();
-        cJSON_AddNumberToObject(p, "scene_id", (double)id);
-        cJSON_AddStringToObject(p, "state", state);
-        if (reason)
-                cJSON_AddStringToObject(p, "reason", reason);
-        else
-                cJSON_AddNullToObject(p, "reason");
-        rsd_job_emit(c, RSD_TOPIC_SCENE, "scene.state", p);
-}
 
 static int process_scene(rsd_job_ctx *c, int64_t id, double base, double span, cJSON *results) {
         rsd_store *s = rsd_job_store(c);
@@ -444,7 +442,7 @@ static int process_scene(rsd_job_ctx *c, int64_t id, double base, double span, c
                 r = rsd_job_fail(c, k, "scene %lld: cannot store the result: %s", (long long)id, rsd_store_errmsg(s));
                 goto out;
         }
-        emit_scene_state(c, id, state, reason[0] ? reason : NULL);
+        rsd_job_emit(c, RSD_TOPIC_SCENE, "scene.state", rsd_scene_state_params(id, state, reason[0] ? reason : NULL));
         cJSON *e = cJSON_CreateObject();
         cJSON_AddNumberToObject(e, "scene_id", (double)id);
         cJSON_AddStringToObject(e, "state", state);

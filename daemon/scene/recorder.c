@@ -106,16 +106,7 @@ static void emit_progress(rsd_recorder *r) {
 }
 
 static void emit_state(rsd_daemon *d, int64_t scene_id, const char *state, const char *reason) {
-        cJSON *p = cJSON_CreateObject();
-        if (!p)
-                return;
-        cJSON_AddNumberToObject(p, "scene_id", (double)scene_id);
-        cJSON_AddStringToObject(p, "state", state);
-        if (reason)
-                cJSON_AddStringToObject(p, "reason", reason);
-        else
-                cJSON_AddNullToObject(p, "reason");
-        rsd_daemon_emit(d, RSD_TOPIC_SCENE, "scene.state", p);
+        rsd_daemon_emit(d, RSD_TOPIC_SCENE, "scene.state", rsd_scene_state_params(scene_id, state, reason));
 }
 
 /* The simulator knows the clean depth: keep it with the scene, for evaluation. */

@@ -657,30 +657,18 @@ int rsd_store_scene_frames_json(rsd_store *s, int64_t scene_id, cJSON **ret) {
 int rsd_store_scene_processing_json(rsd_store *s, int64_t scene_id, cJSON **ret) {
         s->errbuf[0] = 0;
         sqlite3_stmt *st;
-        int rc = sqlite3_prepare_v2(s->db, "SELECT processed_at, params, summary FROM scene_gt WHERE scene_id = ?1",
-                                    -1, &st, NULL);
+        int rc = sqlite3_prepare_v2(s->db, "SELECT processing FROM scenes WHERE id = ?1", -1, &st, NULL);
         if (rc != SQLITE_OK)
                 return rsd_store_fail(s, rc);
         sqlite3_bind_int64(st, 1, scene_id);
         rc = sqlite3_step(st);
-        if (rc == SQLITE_DONE) {
-                sqlite3_finalize(st);
-                *ret = cJSON_CreateNull();
-                return 0;
-        }
         if (rc != SQLITE_ROW) {
                 sqlite3_finalize(st);
-                return rsd_store_fail(s, rc);
+                return rc == SQLITE_DONE ? -ENOENT : rsd_store_fail(s, rc);
         }
-        cJSON *o = cJSON_Parse((const char *)sqlite3_column_text(st, 2));
-        if (!cJSON_IsObject(o)) {
-                cJSON_Delete(o);
-                o = cJSON_CreateObject();
-        }
-        cJSON_AddStringToObject(o, "processed_at", (const char *)sqlite3_column_text(st, 0));
-        cJSON *p = cJSON_Parse((const char *)sqlite3_column_text(st, 1));
-        cJSON_AddItemToObject(o, "params", p ? p : cJSON_CreateNull());
+        const char *text = (const char *)sqlite3_column_text(st, 0);
+        cJSON *o = text ? cJSON_Parse(text) : NULL;
         sqlite3_finalize(st);
-        *ret = o;
+        *ret = o ? o : cJSON_CreateNull();
         return 0;
 }

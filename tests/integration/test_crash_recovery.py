@@ -85,6 +85,31 @@ class CrashRecovery(RsdTestCase):
         self.assertEqual(c.call("scene.get", {"id": sid})["state"], "complete")
         self.assertEqual(db_integrity(d.db), ["ok"])
 
+    def test_sigkill_with_jobs(self):
+        """Jobs survive a crash as records: a running one is marked failed (interrupted), a
+        queued one runs after the restart; none stays 'running', nothing half-written."""
+        d = self.start_daemon()
+        sid, _, _, _ = self.record(d, frames=40, label="jobs")
+        c = d.client()
+        jobs = [c.call("scene.process", {"id": sid})["job_id"] for _ in range(3)]
+        d.kill()
+        c.close()
+        self.assertEqual(db_integrity(d.db), ["ok"])
+        d.start()
+        c = self.client(d)
+        c.call("events.subscribe", {"topics": ["job"]})
+
+        def settled():
+            states = [c.call("job.get", {"id": j}) for j in jobs]
+            return states if all(s["state"] in ("done", "failed") for s in states) else None
+        states = rsdtest.poll_until(settled, what="the jobs to settle after the restart")
+        for s in states:
+            if s["state"] == "failed":
+                self.assertRegex(s["error"], r"(?i)interrupted", s)
+        self.assertEqual(c.call("job.list", {"state": "running"})["jobs"], [])
+        self.assertIn(c.call("scene.get", {"id": sid})["state"], ("complete", "rejected"))
+        self.assertEqual(db_integrity(d.db), ["ok"])
+
 
 if __name__ == "__main__":
     rsdtest.main(needs_imaging=False)
