@@ -590,8 +590,10 @@ static int sim_produce(rsd_sim_camera *s, uint64_t k, uint32_t *ret_flags) {
                         if (r < 0)
                                 return r;
                         rsd_sim_synthesize(part, &s->opt.effects, rsd_hash64(seed ^ 0x3071ull), gain, s->depth, s->color);
+                        /* behind a foreground object the sphere changes nothing: not disturbed */
+                        if (r > 0)
+                                flags |= RSD_FRAME_FLAG_DISTURBED;
                 }
-                flags |= RSD_FRAME_FLAG_DISTURBED;
         }
         *ret_flags = flags;
         return 0;

@@ -16,7 +16,8 @@
 #define RSD_SIM_MAX_DISTURBANCES 32
 
 typedef enum rsd_sim_disturbance_type {
-        RSD_SIM_DISTURB_MOTION,    /* motion@START+COUNT: a sphere crosses the view left to right */
+        RSD_SIM_DISTURB_MOTION,    /* motion@START+COUNT: a sphere crosses the view left to right;
+                                    * frames where it is hidden behind something are not flagged */
         RSD_SIM_DISTURB_LIGHTING,  /* lighting@START+COUNT[:GAIN]: colour values × GAIN (default
                                     * lighting_gain; 0 ≈ light off); depth unchanged */
         RSD_SIM_DISTURB_DROP,      /* drop@START+COUNT: frames lost on the way (sequence skips) */

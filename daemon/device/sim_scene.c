@@ -1255,6 +1255,7 @@ int rsd_sim_render_overlay(rsd_sim_render *r, const rsd_sim_render *base, const 
         if (rr < 0)
                 return rr;
         fx_cut_init(&cut, e);
+        int visible = 0;
 
         for (int row = 0; row < r->rect.h; row++) {
                 int vv = r->rect.y + row;
@@ -1272,6 +1273,7 @@ int rsd_sim_render_overlay(rsd_sim_render *r, const rsd_sim_render *base, const 
                                 h.prim = &c.xp;
                                 shade_pixel(&c, r, i, u, q, &h);
                                 effects_pixel(r, i, u, e, &cut);
+                                visible++;
                                 continue;
                         }
                         r->z[i] = base->z[bi];
@@ -1298,7 +1300,7 @@ int rsd_sim_render_overlay(rsd_sim_render *r, const rsd_sim_render *base, const 
                 }
         }
         cast_ctx_done(&c);
-        return 0;
+        return visible;
 }
 
 void rsd_sim_sphere_rect(const rsd_sim_view *v, const rsd_sim_sphere *sp, rsd_sim_rect *ret) {

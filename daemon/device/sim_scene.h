@@ -215,7 +215,8 @@ void rsd_sim_render_effects(rsd_sim_render *r, const rsd_sim_effects *e);
  * from (base: the whole view, geometry and effects passes done): pixels the sphere covers
  * are cast in full, the others copy base and only test whether the sphere hides them from
  * the right imager; runs the effects pass where something changed. Gives the same result as
- * rsd_sim_render_scene(r, s, sp) + rsd_sim_render_effects(r, e). -EINVAL, -ENOMEM. */
+ * rsd_sim_render_scene(r, s, sp) + rsd_sim_render_effects(r, e). Returns the number of
+ * pixels where the sphere itself is seen (0 when it is behind something), -EINVAL, -ENOMEM. */
 int rsd_sim_render_overlay(rsd_sim_render *r, const rsd_sim_render *base, const rsd_sim_scene *s,
                            const rsd_sim_sphere *sp, const rsd_sim_effects *e);
 /* The image rect an extra sphere can change (its projection, plus its occlusion shadow on

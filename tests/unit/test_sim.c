@@ -416,7 +416,7 @@ static void test_overlay(void) {
         rsd_sim_view v;
         rsd_sim_effects e;
         rsd_sim_scene *s;
-        int bad = 0, outside = 0, covered = 0;
+        int bad = 0, outside = 0, covered = 0, visible = 0;
 
         view_exact(&v, RSD_SIM_D435, 424, 240);
         rsd_sim_effects_init(&e);
@@ -433,7 +433,9 @@ static void test_overlay(void) {
                 CHECK(rc.w > 0 && rc.h > 0, "sphere rect empty at %g", prog);
                 MUST(rsd_sim_render_new(&v, &rc, &a) == 0);
                 MUST(rsd_sim_render_new(&v, &rc, &b) == 0);
-                CHECK(rsd_sim_render_overlay(a, base, s, &sp, &e) == 0, "overlay");
+                int vis = rsd_sim_render_overlay(a, base, s, &sp, &e);
+                CHECK(vis >= 0, "overlay: %d", vis);
+                visible += RSD_MAX(vis, 0);
                 rsd_sim_render_scene(b, s, &sp);
                 rsd_sim_render_effects(b, &e);
                 for (size_t i = 0; i < a->n; i++)
@@ -458,6 +460,7 @@ static void test_overlay(void) {
         CHECK(bad == 0, "overlay differs from a full render in %d pixels", bad);
         CHECK(outside == 0, "%d pixels outside the sphere rect changed", outside);
         CHECK(covered > 5 * 2000, "sphere covers only %d pixels", covered);
+        CHECK(visible == covered, "overlay says %d pixels show the sphere, the masks %d", visible, covered);
         rsd_sim_render_free(full_view);
         rsd_sim_render_free(base);
         rsd_sim_scene_free(s);
