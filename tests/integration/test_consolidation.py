@@ -144,18 +144,27 @@ class Consolidation(RsdTestCase):
         self.assertLessEqual(errors[3], errors[2] * 1.02, "64 frames worse than 16: %r" % errors)
 
     def test_too_few_frames_rejects_the_scene(self):
-        d = self.start_daemon(fps=30, extra_args=["--sim-disturb", "motion@2+16"])
+        # min_kept 200 of a 200-frame reference: a 20-frame scene needs more than 20 kept
+        # frames, which it cannot have, so the rule rejects it whatever the simulator did
+        d = self.start_daemon(fps=30)
         c = self.client(d)
         c.call("events.subscribe")
         sid = self.record(c, 20)
-        job, _ = self.process(c, sid)
+        job, _ = self.process(c, sid, min_kept=200)
         self.assertEqual(job["result"]["scenes"][0]["state"], "rejected")
         s = c.call("scene.get", {"id": sid})
         self.assertEqual(s["state"], "rejected")
         self.assertRegex(s["reason"], "too few frames")
-        # a rejected scene can be processed again with looser rules
-        job, _ = self.process(c, sid, motion_max_fraction=1.0)
-        self.assertEqual(c.call("scene.get", {"id": sid})["state"], "complete")
+        self.assertEqual(s["processing"]["verdict"], "too-few-frames")
+        self.assertEqual(s["processing"]["kept"] + s["processing"]["rejected"], 20)
+        with self.assertRaises(rsdtest.RpcError) as e:   # no ground truth for a rejected scene
+            c.call("scene.gt", {"id": sid})
+        self.assertEqual(e.exception.code, INVALID_STATE)
+        # a rejected scene can be processed again with the default rule
+        self.process(c, sid)
+        s = c.call("scene.get", {"id": sid})
+        self.assertEqual(s["state"], "complete")
+        self.assertEqual(s["processing"]["verdict"], "ok")
 
     def test_process_errors_and_jobs(self):
         d = self.start_daemon()
