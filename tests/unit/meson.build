@@ -5,6 +5,8 @@ unit_tests = {
   'store' : ['test_store.c'],
   'sim' : ['test_sim.c'],
   'consolidate' : ['test_consolidate.c'],
+  'noise_effects' : ['test_noise_effects.c'],
+  'noise_features' : ['test_noise_features.c'],
 }
 foreach name, srcs : unit_tests
   exe = executable('test_' + name, srcs,

@@ -1,0 +1,366 @@
+/* A noise model: a set of library effects with one parameter vector, per-pixel prediction and
+ * frame sampling by the composition rule in effects.h. */
+#include "daemon/noise/effects.h"
+
+#include <errno.h>
+#include <math.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+
+#include "common/util.h"
+
+struct rsd_noise_model {
+        rsd_noise_camera_kind cam;
+        int n_effects;
+        const rsd_effect_desc **effects;
+        int *offset;            /* first parameter of effect i */
+        int n_params;
+        double *values;
+};
+
+void rsd_noise_model_free(rsd_noise_model *m) {
+        if (!m)
+                return;
+        free(m->effects);
+        free(m->offset);
+        free(m->values);
+        free(m);
+}
+
+int rsd_noise_model_new(rsd_noise_camera_kind cam, const char *const *ids, int n_ids,
+                        rsd_noise_model **ret) {
+        if (!ret || n_ids < 0 || (n_ids > 0 && !ids) || (cam != RSD_NOISE_D415 && cam != RSD_NOISE_D435))
+                return -EINVAL;
+        const rsd_effect_desc **eff = calloc(n_ids ? (size_t)n_ids : 1, sizeof(*eff));
+        if (!eff)
+                return -ENOMEM;
+        int np = 0;
+        for (int i = 0; i < n_ids; i++) {
+                int r = rsd_effect_lookup(ids[i], &eff[i]);
+                if (r < 0) {
+                        free(eff);
+                        return r;
+                }
+                for (int j = 0; j < i; j++)
+                        if (eff[j] == eff[i]) {
+                                free(eff);
+                                return -EEXIST;
+                        }
+                np += eff[i]->n_params;
+        }
+        rsd_noise_model *m = calloc(1, sizeof(*m));
+        int *off = calloc(n_ids ? (size_t)n_ids : 1, sizeof(*off));
+        double *val = calloc(np ? (size_t)np : 1, sizeof(*val));
+        if (!m || !off || !val) {
+                free(m);
+                free(off);
+                free(val);
+                free(eff);
+                return -ENOMEM;
+        }
+        int k = 0;
+        for (int i = 0; i < n_ids; i++) {
+                off[i] = k;
+                k += eff[i]->n_params;
+        }
+        *m = (rsd_noise_model){ .cam = cam, .n_effects = n_ids, .effects = eff, .offset = off,
+                                .n_params = np, .values = val };
+        rsd_noise_model_reset_defaults(m);
+        *ret = m;
+        return 0;
+}
+
+int rsd_noise_model_new_from_list(rsd_noise_camera_kind cam, const char *list, rsd_noise_model **ret) {
+        if (!list || !ret)
+                return -EINVAL;
+        char *buf = strdup(list);
+        if (!buf)
+                return -ENOMEM;
+        int cap = 1;
+        for (const char *p = list; *p; p++)
+                cap += *p == ',';
+        const char **ids = calloc((size_t)cap, sizeof(*ids));
+        if (!ids) {
+                free(buf);
+                return -ENOMEM;
+        }
+        int n = 0;
+        char *save = NULL;
+        for (char *t = strtok_r(buf, ",", &save); t; t = strtok_r(NULL, ",", &save)) {
+                while (*t == ' ' || *t == '\t')
+                        t++;
+                char *e = t + strlen(t);
+                while (e > t && (e[-1] == ' ' || e[-1] == '\t'))
+                        *--e = 0;
+                if (*t)
+                        ids[n++] = t;
+        }
+        int r = rsd_noise_model_new(cam, ids, n, ret);
+        free(ids);
+        free(buf);
+        return r;
+}
+
+void rsd_noise_model_reset_defaults(rsd_noise_model *m) {
+        for (int i = 0; i < m->n_effects; i++)
+                for (int j = 0; j < m->effects[i]->n_params; j++)
+                        m->values[m->offset[i] + j] = m->effects[i]->params[j].def[m->cam];
+}
+
+rsd_noise_camera_kind rsd_noise_model_camera(const rsd_noise_model *m) {
+        return m->cam;
+}
+
+int rsd_noise_model_n_effects(const rsd_noise_model *m) {
+        return m->n_effects;
+}
+
+const rsd_effect_desc *rsd_noise_model_effect(const rsd_noise_model *m, int i) {
+        return i >= 0 && i < m->n_effects ? m->effects[i] : NULL;
+}
+
+bool rsd_noise_model_has_effect(const rsd_noise_model *m, const char *id) {
+        for (int i = 0; i < m->n_effects; i++)
+                if (strcmp(m->effects[i]->id, id) == 0)
+                        return true;
+        return false;
+}
+
+int rsd_noise_model_n_params(const rsd_noise_model *m) {
+        return m->n_params;
+}
+
+/* Parameter i → (effect, local index). */
+static int locate(const rsd_noise_model *m, int i, int *eff, int *loc) {
+        if (i < 0 || i >= m->n_params)
+                return -EINVAL;
+        int e = m->n_effects - 1;
+        while (m->offset[e] > i || m->effects[e]->n_params == 0)
+                e--;
+        *eff = e;
+        *loc = i - m->offset[e];
+        return 0;
+}
+
+int rsd_noise_model_param_name(const rsd_noise_model *m, int i, char *buf, size_t n) {
+        int e, j;
+        int r = locate(m, i, &e, &j);
+        if (r < 0)
+                return r;
+        int w = snprintf(buf, n, "%s.%s", m->effects[e]->id, m->effects[e]->params[j].name);
+        return w < 0 || (size_t)w >= n ? -ENOBUFS : 0;
+}
+
+int rsd_noise_model_param_info(const rsd_noise_model *m, int i, const rsd_effect_param **desc,
+                               double *def, double *lo, double *hi) {
+        int e, j;
+        int r = locate(m, i, &e, &j);
+        if (r < 0)
+                return r;
+        const rsd_effect_param *p = &m->effects[e]->params[j];
+        if (desc)
+                *desc = p;
+        if (def)
+                *def = p->def[m->cam];
+        if (lo)
+                *lo = p->lo[m->cam];
+        if (hi)
+                *hi = p->hi[m->cam];
+        return 0;
+}
+
+int rsd_noise_model_param_index(const rsd_noise_model *m, const char *name) {
+        if (!name)
+                return -EINVAL;
+        const char *dot = strchr(name, '.');
+        if (!dot)
+                return -ENOENT;
+        size_t idlen = (size_t)(dot - name);
+        for (int i = 0; i < m->n_effects; i++) {
+                const rsd_effect_desc *d = m->effects[i];
+                if (strlen(d->id) != idlen || strncmp(d->id, name, idlen) != 0)
+                        continue;
+                for (int j = 0; j < d->n_params; j++)
+                        if (strcmp(d->params[j].name, dot + 1) == 0)
+                                return m->offset[i] + j;
+        }
+        return -ENOENT;
+}
+
+int rsd_noise_model_get_param(const rsd_noise_model *m, const char *name, double *ret) {
+        int i = rsd_noise_model_param_index(m, name);
+        if (i < 0)
+                return i;
+        *ret = m->values[i];
+        return 0;
+}
+
+static int check_bound(const rsd_noise_model *m, int i, double v) {
+        double lo = NAN, hi = NAN;
+        if (rsd_noise_model_param_info(m, i, NULL, NULL, &lo, &hi) < 0)
+                return -EINVAL;
+        return isfinite(v) && v >= lo && v <= hi ? 0 : -ERANGE;
+}
+
+int rsd_noise_model_set_param(rsd_noise_model *m, const char *name, double value) {
+        int i = rsd_noise_model_param_index(m, name);
+        if (i < 0)
+                return i;
+        int r = check_bound(m, i, value);
+        if (r < 0)
+                return r;
+        m->values[i] = value;
+        return 0;
+}
+
+int rsd_noise_model_set_overrides(rsd_noise_model *m, const char *list) {
+        if (!list)
+                return -EINVAL;
+        double *v = malloc(m->n_params ? (size_t)m->n_params * sizeof(double) : 1);
+        char *buf = strdup(list);
+        int r = 0;
+        if (!v || !buf) {
+                r = -ENOMEM;
+                goto out;
+        }
+        memcpy(v, m->values, (size_t)m->n_params * sizeof(double));
+        char *save = NULL;
+        for (char *t = strtok_r(buf, ",", &save); t; t = strtok_r(NULL, ",", &save)) {
+                while (*t == ' ')
+                        t++;
+                if (!*t)
+                        continue;
+                char *eq = strchr(t, '=');
+                if (!eq) {
+                        r = -EINVAL;
+                        goto out;
+                }
+                *eq = 0;
+                char *e = eq;
+                while (e > t && e[-1] == ' ')
+                        *--e = 0;
+                char *end;
+                double x = strtod(eq + 1, &end);
+                while (*end == ' ')
+                        end++;
+                if (end == eq + 1 || *end) {
+                        r = -EINVAL;
+                        goto out;
+                }
+                int i = rsd_noise_model_param_index(m, t);
+                if (i < 0) {
+                        r = i;
+                        goto out;
+                }
+                if ((r = check_bound(m, i, x)) < 0)
+                        goto out;
+                v[i] = x;
+        }
+        memcpy(m->values, v, (size_t)m->n_params * sizeof(double));
+out:
+        free(v);
+        free(buf);
+        return r;
+}
+
+int rsd_noise_model_params_vector(const rsd_noise_model *m, double *out, int n) {
+        if (n != m->n_params || (n && !out))
+                return -EINVAL;
+        memcpy(out, m->values, (size_t)n * sizeof(double));
+        return 0;
+}
+
+int rsd_noise_model_set_vector(rsd_noise_model *m, const double *v, int n) {
+        if (n != m->n_params || (n && !v))
+                return -EINVAL;
+        for (int i = 0; i < n; i++)
+                if (check_bound(m, i, v[i]) < 0)
+                        return -ERANGE;
+        memcpy(m->values, v, (size_t)n * sizeof(double));
+        return 0;
+}
+
+int rsd_noise_model_bounds_vector(const rsd_noise_model *m, double *lo, double *hi, int n) {
+        if (n != m->n_params)
+                return -EINVAL;
+        for (int i = 0; i < n; i++)
+                rsd_noise_model_param_info(m, i, NULL, NULL, lo ? &lo[i] : NULL, hi ? &hi[i] : NULL);
+        return 0;
+}
+
+static bool camera_ok(const rsd_noise_camera *cam) {
+        return cam && cam->fx > 0 && cam->baseline_m > 0 && cam->depth_scale > 0 &&
+               isfinite(cam->fx) && isfinite(cam->baseline_m);
+}
+
+/* Runs the effects on one pixel of depth z; false when z has no prediction. */
+static bool predict_z(const rsd_noise_model *m, const rsd_noise_camera *cam,
+                      const rsd_pixel_features *f, double z, int only, rsd_pixel_pred *out) {
+        rsd_pixel_pred_init(out);
+        if (!(z > 0) || !isfinite(z))
+                return false;
+        rsd_effect_ctx c = { .cam = cam, .f = f, .z = z, .fB = cam->fx * cam->baseline_m };
+        c.d = c.fB / z;
+        for (int i = 0; i < m->n_effects; i++)
+                if (only < 0 || only == i)
+                        m->effects[i]->predict(&c, m->values + m->offset[i], out);
+        rsd_pixel_pred_finish(out, &c);
+        return true;
+}
+
+int rsd_noise_model_predict(const rsd_noise_model *m, const rsd_noise_camera *cam,
+                            const rsd_pixel_features *f, int only_effect, rsd_pixel_pred *ret) {
+        if (!m || !f || !ret || !camera_ok(cam) || only_effect >= m->n_effects || only_effect < -1)
+                return -EINVAL;
+        rsd_pixel_pred p;
+        if (!predict_z(m, cam, f, f->z, only_effect, &p))
+                return -EINVAL;
+        *ret = p;
+        return 0;
+}
+
+/* Draws one return from the prediction; 0 is a dropout. */
+static uint16_t draw(const rsd_pixel_pred *p, double fB, double d, double scale, rsd_rng *rng) {
+        if (rsd_rng_uniform(rng) < p->p)
+                return 0;
+        double base = d;
+        if (p->w_alt > 0 || p->w_fly > 0) {
+                double x = rsd_rng_uniform(rng);
+                if (x < p->w_alt)
+                        base = p->d_alt;
+                else if (x < p->w_alt + p->w_fly)
+                        base = d + (p->d_alt - d) * rsd_rng_uniform(rng);
+        }
+        double D = base + p->bias_d;
+        if (p->var_d > 0)
+                D += sqrt(p->var_d) * rsd_rng_gauss(rng);
+        if (p->disp_grid > 0)
+                D = round(D / p->disp_grid) * p->disp_grid;
+        if (!(D > 0))
+                return 0;
+        double q = round(fB / D / scale);
+        return q >= 1 && q <= 65535 ? (uint16_t)q : 0;
+}
+
+int rsd_noise_model_sample(const rsd_noise_model *m, const rsd_noise_camera *cam,
+                           const float *clean, const rsd_pixel_features *feat, uint64_t seed,
+                           uint16_t *out) {
+        if (!m || !camera_ok(cam) || !clean || !feat || !out || cam->width <= 0 || cam->height <= 0)
+                return -EINVAL;
+        size_t n = (size_t)cam->width * (size_t)cam->height;
+        double fB = cam->fx * cam->baseline_m;
+        uint64_t key = rsd_hash64(seed ^ 0x6e6f697365ULL); /* "noise" */
+        for (size_t i = 0; i < n; i++) {
+                double z = clean[i];
+                rsd_pixel_pred p;
+                if (!predict_z(m, cam, &feat[i], z, -1, &p)) {
+                        out[i] = 0;
+                        continue;
+                }
+                rsd_rng rng;
+                rsd_rng_seed(&rng, rsd_hash64(key + (uint64_t)i));
+                out[i] = draw(&p, fB, fB / z, cam->depth_scale, &rng);
+        }
+        return 0;
+}
