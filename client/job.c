@@ -104,16 +104,18 @@ int job_not_done(const cJSON *final, const char *what) {
 
 /* ---- waiting ---- */
 
-static int send_job_cancel(rpc_client *c, progress *p, int64_t id) {
+/* Asks the daemon to cancel what we wait for ("scene.cancel" or "job.cancel"); noun names
+ * it in messages. Returns 0 to keep waiting, or an exit status. */
+int send_cancel_request(rpc_client *c, progress *p, const char *method, const char *noun, int64_t id) {
         rpc_msg *m = NULL;
-        progress_note(p, "Cancelling job %" PRId64 " (Ctrl-C again to stop waiting)...", id);
-        int r = rpc_call(c, "job.cancel", id_params(id), &m);
+        progress_note(p, "Cancelling %s %" PRId64 " (Ctrl-C again to stop waiting)...", noun, id);
+        int r = rpc_call(c, method, id_params(id), &m);
         rpc_msg_free(m);
         if (r == RPC_ERR_DAEMON && c->err_code == RSD_RPC_INVALID_STATE)
                 return 0;   /* it ended meanwhile: its final state is on its way */
         if (r == RPC_ERR_DAEMON) {
                 progress_clear(p);
-                fprintf(stderr, "rsdctl: cannot cancel job %" PRId64 ": %s\n", id, c->err_message);
+                fprintf(stderr, "rsdctl: cannot cancel %s %" PRId64 ": %s\n", noun, id, c->err_message);
                 return 0;   /* keep waiting */
         }
         if (r < 0) {
@@ -145,7 +147,7 @@ int wait_job(rpc_client *c, int64_t id, const char *title, job_sigint on_sigint,
                                 die_by_signal(last_signal);
                         }
                         cancel_sent = true;
-                        r = send_job_cancel(c, &p, id);
+                        r = send_cancel_request(c, &p, "job.cancel", "job", id);
                         if (r != 0)
                                 return r;
                         continue;

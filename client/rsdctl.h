@@ -7,6 +7,7 @@
 #include <stdbool.h>
 #include <stdint.h>
 
+#include "client/progress.h"
 #include "client/rpc.h"
 
 #define _unused_ __attribute__((unused))
@@ -123,6 +124,9 @@ typedef enum job_sigint {
  * error, result}; state done, failed or cancelled), or the exit status of a failure
  * (reported on stderr). title: "import job 3". */
 int wait_job(rpc_client *c, int64_t id, const char *title, job_sigint on_sigint, cJSON **ret);
+/* Asks the daemon to cancel what rsdctl waits for: method "scene.cancel" or "job.cancel",
+ * noun "scene" or "job" for messages. Returns 0 to keep waiting, or an exit status. */
+int send_cancel_request(rpc_client *c, progress *p, const char *method, const char *noun, int64_t id);
 /* Reports a job that did not end done ("rsdctl: import failed: ERROR") from its final
  * job.state params; returns EXIT_DAEMON. what: "import". */
 int job_not_done(const cJSON *final, const char *what);

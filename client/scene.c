@@ -626,24 +626,6 @@ finish:
 
 /* ---- record ---- */
 
-static int send_cancel(rpc_client *c, progress *p, int64_t id) {
-        rpc_msg *m = NULL;
-        progress_note(p, "Cancelling scene %" PRId64 " (Ctrl-C again to stop waiting)...", id);
-        int r = rpc_call(c, "scene.cancel", id_params(id), &m);
-        rpc_msg_free(m);
-        if (r == RPC_ERR_DAEMON && c->err_code == RSD_RPC_INVALID_STATE)
-                return 0;   /* it ended meanwhile: its final state is on its way */
-        if (r == RPC_ERR_DAEMON) {
-                progress_clear(p);
-                fprintf(stderr, "rsdctl: cannot cancel scene %" PRId64 ": %s\n", id, c->err_message);
-                return 0;   /* keep waiting */
-        }
-        if (r < 0) {
-                progress_clear(p);
-                return call_failed(c, r);
-        }
-        return 0;
-}
 
 int verb_scene_record(_unused_ int argc, _unused_ char **argv) {
         rpc_client *c = NULL;
@@ -726,7 +708,7 @@ int verb_scene_record(_unused_ int argc, _unused_ char **argv) {
         while (!final_state) {
                 if (got_signal && !cancel_sent) {
                         cancel_sent = true;
-                        r = send_cancel(c, &p, id);
+                        r = send_cancel_request(c, &p, "scene.cancel", "scene", id);
                         if (r != 0)
                                 goto finish;
                         continue;
