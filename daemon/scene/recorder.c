@@ -45,6 +45,10 @@ struct rsd_recorder {
         int64_t scene_id;
         int total, accepted, stored, dropped, flagged, in_flight;
         bool finished;
+        /* The camera went away: no more frames, but the ones already captured are still
+         * encoding; they are stored before the scene ends failed with end_why. */
+        bool draining;
+        char end_why[200];
         int width, height;
         uint64_t start_usec, last_progress_usec;
         uint8_t *ref;
@@ -177,6 +181,7 @@ static void encode_work(uv_work_t *w) {
 }
 
 static void store_ready(rsd_recorder *r);
+static void finish_drained(rsd_recorder *r);
 
 static void encode_done(uv_work_t *w, int status) {
         encode_job *j = w->data;
@@ -189,6 +194,7 @@ static void encode_done(uv_work_t *w, int status) {
         } else {
                 r->ready[j->index % MAX_IN_FLIGHT] = j;
                 store_ready(r);
+                finish_drained(r);
         }
         recorder_free_if_idle(r);
 }
@@ -276,7 +282,7 @@ static void recorder_take_frame(rsd_recorder *r, const rsd_frame *f);
 
 void rsd_recorder_on_frame(rsd_daemon *d, const rsd_frame *f) {
         rsd_recorder *r = d->recorder;
-        if (!r || r->finished || r->accepted >= r->total)
+        if (!r || r->finished || r->draining || r->accepted >= r->total)
                 return;
         recorder_take_frame(r, f);
         recorder_free_if_idle(r);
@@ -409,15 +415,31 @@ void rsd_recorder_camera_event(rsd_daemon *d, rsd_camera_event ev, int err) {
         rsd_recorder *r = d->recorder;
         if (!r || ev == RSD_CAMERA_ATTACHED)
                 return;
-        char why[256];
+        if (r->finished || r->draining)
+                return;
         if (ev == RSD_CAMERA_DETACHED)
-                snprintf(why, sizeof(why), "the camera was unplugged; %d of %d frames were recorded",
-                         r->stored, r->total);
+                snprintf(r->end_why, sizeof(r->end_why), "the camera was unplugged");
         else
-                snprintf(why, sizeof(why), "the camera stream failed (%s); %d of %d frames were recorded",
-                         strerror(err < 0 ? -err : EIO), r->stored, r->total);
-        recorder_finish(r, "failed", why);
+                snprintf(r->end_why, sizeof(r->end_why), "the camera stream failed (%s)",
+                         strerror(err < 0 ? -err : EIO));
+        /* Frames captured before it went away are kept: let the encodes in flight land
+         * (the ones held for the motion preview go too, unscored), then end the scene. */
+        r->draining = true;
+        int n = r->n_held;
+        r->n_held = 0;
+        for (int i = 0; i < n; i++)
+                queue_job(r, r->held[i]);
+        finish_drained(r);
         recorder_free_if_idle(r);
+}
+
+/* Ends a draining recording once nothing is in flight. */
+static void finish_drained(rsd_recorder *r) {
+        if (!r->draining || r->finished || r->in_flight > 0)
+                return;
+        char why[320];
+        snprintf(why, sizeof(why), "%s; %d of %d frames were recorded", r->end_why, r->stored, r->total);
+        recorder_finish(r, "failed", why);
 }
 
 int64_t rsd_recorder_scene_id(const rsd_recorder *r) { return r->scene_id; }

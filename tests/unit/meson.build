@@ -7,6 +7,8 @@ unit_tests = {
   'consolidate' : ['test_consolidate.c'],
   'noise_effects' : ['test_noise_effects.c'],
   'noise_features' : ['test_noise_features.c'],
+  'noise_fit' : ['test_noise_fit.c'],
+  'noise_compare' : ['test_noise_compare.c'],
 }
 foreach name, srcs : unit_tests
   exe = executable('test_' + name, srcs,
