@@ -133,3 +133,10 @@ double rsd_rng_gauss(rsd_rng *r) {
                 u1 = 1e-300;
         return sqrt(-2.0 * log(u1)) * cos(2.0 * M_PI * u2);
 }
+
+uint64_t rsd_memory_budget(void) {
+        long pages = sysconf(_SC_PHYS_PAGES), size = sysconf(_SC_PAGESIZE);
+        if (pages <= 0 || size <= 0)
+                return UINT64_C(4) << 30;
+        return (uint64_t)pages * (uint64_t)size / 2;
+}

@@ -14,6 +14,10 @@ int rsd_write_file_atomic(const char *path, const void *data, size_t len);
 /* mkdir -p with mode. */
 int rsd_mkdir_p(const char *path, unsigned mode);
 
+/* Bytes a job may hold decoded at once: half the machine's memory (so a 10000-frame scene
+ * fails with a message instead of meeting the OOM killer). */
+uint64_t rsd_memory_budget(void);
+
 /* Deterministic PRNG (xoshiro256**), seeded through splitmix64. */
 typedef struct rsd_rng { uint64_t s[4]; } rsd_rng;
 void rsd_rng_seed(rsd_rng *r, uint64_t seed);

@@ -460,7 +460,7 @@ static size_t export_noise_files(rsd_reply *r, const rsd_scene_gt *g, const void
         void *raw = NULL;
         size_t n = (size_t)g->width * g->height, before = r->n_atts, bytes = 0;
         if (rsd_png_decode(depth_png, depth_len, &w, &h, &ch, &bits, &raw) < 0 || w != g->width || h != g->height ||
-            ch != 1) {
+            ch != 1 || bits != 16) {
                 free(raw);
                 return 0;
         }

@@ -285,11 +285,11 @@ static void client_feed_result(rsd_client *c, int r) {
                 snprintf(msg, sizeof(msg), "request too large: a line may hold at most %zu bytes",
                          c->reader.max_line);
                 log_warning("client %u: %s; closing the connection", c->id, msg);
-                client_send_error(c, NULL, RSD_RPC_TOO_LARGE, msg);
+                c->close_after_write = true;   /* first: the write must not restart reading */
                 if (c->reading)
                         uv_read_stop((uv_stream_t *)&c->pipe);
                 c->reading = false;
-                c->close_after_write = true;
+                client_send_error(c, NULL, RSD_RPC_TOO_LARGE, msg);
                 if (c->queued == 0)
                         client_close(c);
         } else if (r == RSD_LINE_PAUSE) {
@@ -370,8 +370,8 @@ static void on_connection(uv_stream_t *listener, int status) {
         }
         if (s->n_clients > s->cfg.max_clients) {
                 log_warning("connection limit (%d) reached; refusing a client", s->cfg.max_clients);
+                c->close_after_write = true;   /* first: the write must not start reading */
                 client_send_error(c, NULL, RSD_RPC_TOO_MANY_CLIENTS, "too many clients are connected");
-                c->close_after_write = true;
                 return;
         }
         log_debug("client %u: connected", c->id);

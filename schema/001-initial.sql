@@ -25,7 +25,7 @@ CREATE TABLE camera_intrinsics (
 );
 
 CREATE TABLE scenes (
-        id               INTEGER PRIMARY KEY,
+        id               INTEGER PRIMARY KEY AUTOINCREMENT,   -- never reused: jobs refer to scenes by id
         label            TEXT NOT NULL DEFAULT '',
         camera_id        INTEGER NOT NULL REFERENCES cameras(id),
         width            INTEGER NOT NULL,

@@ -3,7 +3,7 @@
 -- Background work (import, processing; later fitting, training, augmentation). A job found
 -- 'running' at start-up was interrupted and is marked failed.
 CREATE TABLE jobs (
-        id          INTEGER PRIMARY KEY,
+        id          INTEGER PRIMARY KEY AUTOINCREMENT,
         kind        TEXT NOT NULL,
         params      TEXT NOT NULL DEFAULT '{}',     -- JSON
         state       TEXT NOT NULL DEFAULT 'queued'

@@ -300,6 +300,15 @@ static void run_one(rsd_jobs *j, int64_t id) {
         }
         if (!kind) {
                 log_warning("job %lld: unknown kind or no longer queued, skipping", (long long)id);
+                uv_mutex_lock(&j->lock);
+                j->running_id = 0;
+                j->cancel_running = false;
+                uv_mutex_unlock(&j->lock);
+                if (c.kind[0]) {   /* a row of a kind this rsdd does not know */
+                        set_state(s, id, "failed", "unknown job kind", NULL, false, true);
+                        push_event(j, RSD_TOPIC_JOB, "job.state",
+                                   state_event(id, c.kind, "failed", "unknown job kind", NULL));
+                }
                 cJSON_Delete(c.params);
                 return;
         }
@@ -409,9 +418,17 @@ static int recover(rsd_jobs *j) {
         rc = sqlite3_prepare_v2(rsd_store_db(s), "SELECT id FROM jobs WHERE state = 'queued' ORDER BY id", -1, &st, NULL);
         if (rc != SQLITE_OK)
                 return rsd_store_fail(s, rc);
-        while (sqlite3_step(st) == SQLITE_ROW)
-                enqueue(j, sqlite3_column_int64(st, 0));
+        int64_t dropped[64];
+        int n_dropped = 0;
+        while (sqlite3_step(st) == SQLITE_ROW) {
+                int64_t id = sqlite3_column_int64(st, 0);
+                if (enqueue(j, id) < 0 && n_dropped < (int)RSD_ARRAY_SIZE(dropped))
+                        dropped[n_dropped++] = id;
+        }
         sqlite3_finalize(st);
+        /* beyond the queue limit: say so instead of leaving them queued forever */
+        for (int i = 0; i < n_dropped; i++)
+                set_state(s, dropped[i], "failed", "too many queued jobs", NULL, false, true);
         return 0;
 }
 

@@ -20,6 +20,7 @@
 
 #define MAX_IMPORT_FRAMES 10000
 #define MAX_FILE_BYTES (256u << 20)
+#define IMPORT_CHUNK 16   /* frames per transaction */
 
 typedef struct import_frame {
         uint16_t *depth;
@@ -56,6 +57,11 @@ static void import_scene_free(import_scene *s) {
 static int add_frame(import_scene *s, rsd_job_ctx *c, const char *path) {
         if (s->n >= MAX_IMPORT_FRAMES)
                 return rsd_job_fail(c, -EFBIG, "%s: more than %d frames", path, MAX_IMPORT_FRAMES);
+        /* decoded depth + colour, and about as much again encoded before storing */
+        uint64_t per = (uint64_t)RSD_MAX(s->intr.width, 1) * (uint64_t)RSD_MAX(s->intr.height, 1) * 8;
+        if ((uint64_t)(s->n + 1) * per > rsd_memory_budget())
+                return rsd_job_fail(c, -EFBIG, "%s: %d frames of %dx%d are more than this machine's memory "
+                                    "budget allows in one import", path, s->n + 1, s->intr.width, s->intr.height);
         import_frame *f = realloc(s->frames, (size_t)(s->n + 1) * sizeof(*f));
         if (!f)
                 return rsd_job_fail(c, -ENOMEM, "out of memory");
@@ -500,8 +506,17 @@ static int store_import(rsd_job_ctx *c, import_scene *is, const char *label, con
         rsd_store *s = rsd_job_store(c);
         snprintf(is->cam.driver, sizeof(is->cam.driver), "import");
         snprintf(is->cam.port, sizeof(is->cam.port), "import");
-        int64_t cam;
-        int k = rsd_store_camera_upsert(s, &is->cam, &is->intr, 1, &cam);
+        /* A camera rsd knows already (an export of its own scenes) keeps its record: the
+         * import's view of it (driver "import", no firmware) must not overwrite it. */
+        int64_t cam = 0;
+        sqlite3_stmt *q;
+        if (sqlite3_prepare_v2(rsd_store_db(s), "SELECT id FROM cameras WHERE serial = ?1", -1, &q, NULL) == SQLITE_OK) {
+                sqlite3_bind_text(q, 1, is->cam.serial, -1, SQLITE_TRANSIENT);
+                if (sqlite3_step(q) == SQLITE_ROW)
+                        cam = sqlite3_column_int64(q, 0);
+                sqlite3_finalize(q);
+        }
+        int k = cam ? 0 : rsd_store_camera_upsert(s, &is->cam, &is->intr, 1, &cam);
         if (k < 0)
                 return rsd_job_fail(c, k, "storage: %s", rsd_store_errmsg(s));
         /* Encode first: the transaction then only writes. */
@@ -526,14 +541,15 @@ static int store_import(rsd_job_ctx *c, import_scene *is, const char *label, con
         int rc = SQLITE_OK;
         if (r < 0)
                 goto out;
-        if ((r = rsd_store_begin(s)) < 0) {
-                r = rsd_job_fail(c, r, "storage: %s", rsd_store_errmsg(s));
-                goto out;
-        }
+        /* The scene row first, as 'recording' (an import in progress), then the frames in
+         * short transactions so that a recording going on meanwhile is never locked out for
+         * long, then 'complete'. A failure deletes what was written; a crash leaves a
+         * 'recording' import, which the next start deletes (rsd_store_recover). */
+        int64_t id = 0;
         rc = sqlite3_prepare_v2(db, "INSERT INTO scenes (label, camera_id, width, height, fps, fx, fy, cx, cy, "
                                 "baseline_m, depth_scale, state, frames_requested, frames_stored, bytes, created_at, "
-                                "finished_at, source, source_path) VALUES (?1,?2,?3,?4,?5,?6,?7,?8,?9,?10,?11,"
-                                "'complete',?12,?12,?13,?14,?14,?15,?16)", -1, &st, NULL);
+                                "source, source_path) VALUES (?1,?2,?3,?4,?5,?6,?7,?8,?9,?10,?11,"
+                                "'recording',?12,?12,?13,?14,?15,?16)", -1, &st, NULL);
         if (rc != SQLITE_OK)
                 goto fail;
         int64_t bytes = 0;
@@ -562,12 +578,22 @@ static int store_import(rsd_job_ctx *c, import_scene *is, const char *label, con
         st = NULL;
         if (rc != SQLITE_DONE)
                 goto fail;
-        int64_t id = sqlite3_last_insert_rowid(db);
+        id = sqlite3_last_insert_rowid(db);
         rc = sqlite3_prepare_v2(db, "INSERT INTO frames (scene_id, idx, sequence, timestamp_ms, depth_png, "
                                 "color_png, flags) VALUES (?1, ?2, ?2, ?3, ?4, ?5, 0)", -1, &st, NULL);
         if (rc != SQLITE_OK)
                 goto fail;
         for (int i = 0; i < n; i++) {
+                if (i % IMPORT_CHUNK == 0) {
+                        if (rsd_job_cancelled(c)) {
+                                r = rsd_job_fail(c, -ECANCELED, "cancelled");
+                                goto undo;
+                        }
+                        if ((r = rsd_store_begin(s)) < 0) {
+                                r = rsd_job_fail(c, r, "storage: %s", rsd_store_errmsg(s));
+                                goto undo;
+                        }
+                }
                 sqlite3_reset(st);
                 sqlite3_bind_int64(st, 1, id);
                 sqlite3_bind_int(st, 2, i);
@@ -580,24 +606,40 @@ static int store_import(rsd_job_ctx *c, import_scene *is, const char *label, con
                 rc = sqlite3_step(st);
                 if (rc != SQLITE_DONE)
                         goto fail;
+                if ((i + 1) % IMPORT_CHUNK == 0 || i == n - 1) {
+                        if ((r = rsd_store_commit(s)) < 0) {
+                                r = rsd_job_fail(c, r, "storage: %s", rsd_store_errmsg(s));
+                                goto undo;
+                        }
+                }
         }
         sqlite3_finalize(st);
         st = NULL;
-        if (rsd_job_cancelled(c)) {
-                rsd_store_fail(s, SQLITE_ABORT);
-                r = rsd_job_fail(c, -ECANCELED, "cancelled");
-                goto out;
-        }
-        if ((r = rsd_store_commit(s)) < 0) {
-                r = rsd_job_fail(c, r, "storage: %s", rsd_store_errmsg(s));
-                goto out;
-        }
+        rc = sqlite3_prepare_v2(db, "UPDATE scenes SET state = 'complete', finished_at = ?2 WHERE id = ?1", -1, &st, NULL);
+        if (rc != SQLITE_OK)
+                goto fail;
+        sqlite3_bind_int64(st, 1, id);
+        sqlite3_bind_text(st, 2, now, -1, SQLITE_TRANSIENT);
+        rc = sqlite3_step(st);
+        sqlite3_finalize(st);
+        st = NULL;
+        if (rc != SQLITE_DONE)
+                goto fail;
         *ret_id = id;
         goto out;
 fail:
         sqlite3_finalize(st);
+        st = NULL;
         r = rsd_store_fail(s, rc);
         r = rsd_job_fail(c, r, "storage: %s", rsd_store_errmsg(s));
+undo:
+        sqlite3_finalize(st);
+        if (id > 0) {   /* nothing half-imported stays */
+                rsd_store_fail(s, SQLITE_ABORT);   /* ends an open transaction */
+                if (rsd_store_scene_delete(s, id) < 0)
+                        log_warning("import: cannot remove the partial scene %lld: %s; the next start removes it",
+                                    (long long)id, rsd_store_errmsg(s));
+        }
 out:
         for (int i = 0; i < n; i++) {
                 if (dpng) free(dpng[i]);

@@ -231,6 +231,22 @@ static int save_result(rsd_store *s, int64_t id, const scene_meta *m, const rsd_
         int r = rsd_store_begin(s);
         if (r < 0)
                 goto out;
+        /* The scene may have been deleted, or be something else by now: check under the lock. */
+        rc = sqlite3_prepare_v2(db, "SELECT 1 FROM scenes WHERE id = ?1 AND state IN ('complete', 'rejected')",
+                                -1, &st, NULL);
+        if (rc != SQLITE_OK)
+                goto fail;
+        sqlite3_bind_int64(st, 1, id);
+        rc = sqlite3_step(st);
+        sqlite3_finalize(st);
+        st = NULL;
+        if (rc != SQLITE_ROW) {
+                if (rc != SQLITE_DONE)
+                        goto fail;
+                rsd_store_fail(s, SQLITE_ABORT);   /* ends the transaction */
+                r = -ESTALE;
+                goto out;
+        }
         rc = sqlite3_prepare_v2(db, "UPDATE frames SET motion_score = ?3, rejected = ?4, reject_reason = ?5 "
                                 "WHERE scene_id = ?1 AND idx = ?2", -1, &st, NULL);
         if (rc != SQLITE_OK)
@@ -380,6 +396,11 @@ static int process_scene(rsd_job_ctx *c, int64_t id, double base, double span, c
         if (n < 1)
                 return rsd_job_fail(c, -EINVAL, "scene %lld has no frames", (long long)id);
 
+        uint64_t need = (uint64_t)n * (uint64_t)m.width * (uint64_t)m.height * 5, budget = rsd_memory_budget();
+        if (need > budget)
+                return rsd_job_fail(c, -EFBIG, "scene %lld: %d frames need %.1f GiB decoded, more than the %.1f GiB "
+                                    "budget; process fewer with max_frames", (long long)id, n, need / 1073741824.0,
+                                    budget / 1073741824.0);
         rsd_consolidate_params p;
         rsd_consolidate_params_init(&p);
         p.motion_threshold = param_num(params, "motion_threshold", p.motion_threshold);
@@ -430,6 +451,10 @@ static int process_scene(rsd_job_ctx *c, int64_t id, double base, double span, c
                 r = rsd_job_fail(c, k, "scene %lld: consolidation failed: %s", (long long)id, strerror(-k));
                 goto out;
         }
+        if (rsd_job_cancelled(c)) {   /* the last chance to leave the scene as it was */
+                r = rsd_job_fail(c, -ECANCELED, "cancelled");
+                goto out;
+        }
         const char *state = res.scene == RSD_SCENE_OK ? "complete" : "rejected";
         char reason[160] = "";
         if (res.scene != RSD_SCENE_OK)
@@ -437,6 +462,11 @@ static int process_scene(rsd_job_ctx *c, int64_t id, double base, double span, c
                          res.n_kept, n);
         cJSON *summary = summary_json(&res, in.depth, n, (size_t)m.width * m.height);
         k = save_result(s, id, &m, &res, &p, max_frames, state, reason[0] ? reason : NULL, summary);
+        if (k == -ESTALE) {
+                cJSON_Delete(summary);
+                r = rsd_job_fail(c, k, "scene %lld was deleted or changed while it was processed", (long long)id);
+                goto out;
+        }
         if (k < 0) {
                 cJSON_Delete(summary);
                 r = rsd_job_fail(c, k, "scene %lld: cannot store the result: %s", (long long)id, rsd_store_errmsg(s));

@@ -190,6 +190,10 @@ void rsd_store_close(rsd_store *s) {
 
 int rsd_store_recover(rsd_store *s) {
         s->errbuf[0] = 0;
+        /* An import interrupted by a crash is removed: an import is all or nothing. */
+        int k = exec(s, "DELETE FROM scenes WHERE state = 'recording' AND source LIKE 'import:%'");
+        if (k < 0)
+                return k;
         char now[32];
         now_iso(now, sizeof(now));
         sqlite3_stmt *st;
