@@ -5,6 +5,7 @@
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
+#include <uv.h>
 
 #include "common/log.h"
 #include "common/util.h"
@@ -111,23 +112,18 @@ int rsd_scene_truth_load(rsd_store *s, int64_t scene_id, int *ret_w, int *ret_h,
         return r;
 }
 
-int rsd_scene_frame_decode(rsd_store *s, int64_t scene_id, int index, int width, int height,
-                           uint16_t **ret_depth, uint8_t **ret_color) {
-        rsd_frame_blobs b;
-        int k = rsd_store_frame_get(s, scene_id, index, &b);
-        if (k < 0)
-                return k;
+/* Decodes blobs already read: depth must be 16-bit grey, colour RGB8, both width×height. */
+static int blobs_decode(const rsd_frame_blobs *b, int width, int height, uint16_t **ret_depth, uint8_t **ret_color) {
         int w, h, ch, bits;
         void *depth = NULL, *color = NULL;
-        k = rsd_png_decode(b.depth_png, b.depth_len, &w, &h, &ch, &bits, &depth);
+        int k = rsd_png_decode(b->depth_png, b->depth_len, &w, &h, &ch, &bits, &depth);
         if (k == 0 && (w != width || h != height || ch != 1 || bits != 16))
                 k = -EBADMSG;
-        if (k == 0 && b.color_png) {
-                k = rsd_png_decode(b.color_png, b.color_len, &w, &h, &ch, &bits, &color);
+        if (k == 0 && b->color_png) {
+                k = rsd_png_decode(b->color_png, b->color_len, &w, &h, &ch, &bits, &color);
                 if (k == 0 && (w != width || h != height || ch != 3 || bits != 8))
                         k = -EBADMSG;
         }
-        rsd_frame_blobs_free(&b);
         if (k < 0) {
                 free(depth);
                 free(color);
@@ -136,6 +132,82 @@ int rsd_scene_frame_decode(rsd_store *s, int64_t scene_id, int index, int width,
         *ret_depth = depth;
         *ret_color = color;
         return 0;
+}
+
+int rsd_scene_frame_decode(rsd_store *s, int64_t scene_id, int index, int width, int height,
+                           uint16_t **ret_depth, uint8_t **ret_color) {
+        rsd_frame_blobs b;
+        int k = rsd_store_frame_get(s, scene_id, index, &b);
+        if (k < 0)
+                return k;
+        k = blobs_decode(&b, width, height, ret_depth, ret_color);
+        rsd_frame_blobs_free(&b);
+        return k;
+}
+
+/* Decoding the stored PNGs is most of a process job's time: a batch is read on the job's
+ * thread (its database connection is its own) and decoded on two threads. */
+#define DECODE_BATCH 16
+
+typedef struct decode_batch {
+        rsd_frame_blobs b[DECODE_BATCH];
+        int n, width, height, first;
+        uint16_t **depth;
+        uint8_t **color;
+        int err[DECODE_BATCH];
+} decode_batch;
+
+typedef struct decode_half {
+        decode_batch *batch;
+        int start;
+} decode_half;
+
+static void decode_half_run(void *arg) {
+        decode_half *h = arg;
+        decode_batch *d = h->batch;
+        for (int i = h->start; i < d->n; i += 2)
+                d->err[i] = blobs_decode(&d->b[i], d->width, d->height, &d->depth[d->first + i],
+                                         &d->color[d->first + i]);
+}
+
+/* Reads and decodes frames [first, first + n) into depth[]/color[]; the index of a frame
+ * that failed in *ret_bad. */
+static int decode_frames(rsd_store *s, int64_t id, int first, int n, int width, int height, uint16_t **depth,
+                         uint8_t **color, int *ret_bad) {
+        decode_batch *d = calloc(1, sizeof(*d));
+        if (!d)
+                return -ENOMEM;
+        d->n = n;
+        d->width = width;
+        d->height = height;
+        d->first = first;
+        d->depth = depth;
+        d->color = color;
+        int k = 0;
+        for (int i = 0; i < n && k == 0; i++)
+                if ((k = rsd_store_frame_get(s, id, first + i, &d->b[i])) < 0) {
+                        *ret_bad = first + i;
+                        d->n = i;
+                }
+        if (k == 0) {
+                decode_half halves[2] = {{d, 0}, {d, 1}};
+                uv_thread_t t;
+                bool threaded = n > 1 && uv_thread_create(&t, decode_half_run, &halves[1]) == 0;
+                decode_half_run(&halves[0]);
+                if (threaded)
+                        uv_thread_join(&t);
+                else if (n > 1)
+                        decode_half_run(&halves[1]);
+                for (int i = 0; i < n && k == 0; i++)
+                        if (d->err[i] < 0) {
+                                k = d->err[i];
+                                *ret_bad = first + i;
+                        }
+        }
+        for (int i = 0; i < DECODE_BATCH; i++)
+                rsd_frame_blobs_free(&d->b[i]);
+        free(d);
+        return k;
 }
 
 /* ---- the process job ---- */
@@ -421,15 +493,17 @@ static int process_scene(rsd_job_ctx *c, int64_t id, double base, double span, c
         }
         char stage[64];
         snprintf(stage, sizeof(stage), "scene %lld: decoding", (long long)id);
-        for (int i = 0; i < n; i++) {
-                k = rsd_scene_frame_decode(s, id, i, m.width, m.height, &depth[i], &color[i]);
+        for (int i = 0; i < n; i += DECODE_BATCH) {
+                int bad = i, cnt = RSD_MIN(DECODE_BATCH, n - i);
+                k = decode_frames(s, id, i, cnt, m.width, m.height, depth, color, &bad);
                 if (k < 0) {
-                        r = rsd_job_fail(c, k, "scene %lld: frame %d cannot be read: %s", (long long)id, i,
+                        r = rsd_job_fail(c, k, "scene %lld: frame %d cannot be read: %s", (long long)id, bad,
                                          k == -ENOENT ? "missing" : strerror(-k));
                         goto out;
                 }
-                have_color &= color[i] != NULL;
-                rsd_job_progress(c, base + span * 0.3 * (i + 1) / n, stage, id);
+                for (int j = i; j < i + cnt; j++)
+                        have_color &= color[j] != NULL;
+                rsd_job_progress(c, base + span * 0.3 * (i + cnt) / n, stage, id);
                 if (rsd_job_cancelled(c)) {
                         r = rsd_job_fail(c, -ECANCELED, "cancelled");
                         goto out;
