@@ -271,15 +271,16 @@ static int m_scene_record(rsd_daemon *d, rsd_client *c, const cJSON *params, rsd
                                        want.width, want.height, want.fps);
         rsd_record_params p = {.frames = (int)frames, .label = label ? label : "", .mode = mode};
         int64_t id;
-        int k = rsd_recorder_start(d, &p, &id);
+        bool storage;
+        int k = rsd_recorder_start(d, &p, &id, &storage);
+        if (k < 0 && storage)
+                return storage_error(d, r, k, "cannot start the recording");
         if (k == -ENODEV)
                 return rsd_reply_error(r, RSD_RPC_NO_CAMERA, "the camera is not attached");
         if (k == -EBUSY)
                 return rsd_reply_error(r, RSD_RPC_BUSY, "the camera is busy");
-        if (k < 0 && d->recorder == NULL && k != -EINVAL)
-                return storage_error(d, r, k, "cannot start the recording");
         if (k < 0)
-                return rsd_reply_error(r, RSD_RPC_INTERNAL_ERROR, "cannot start the recording: %s", strerror(-k));
+                return rsd_reply_error(r, RSD_RPC_NO_CAMERA, "the camera could not start streaming: %s", strerror(-k));
         cJSON *o = cJSON_CreateObject();
         r->result = o;
         cJSON_AddNumberToObject(o, "scene_id", (double)id);

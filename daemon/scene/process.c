@@ -496,6 +496,11 @@ static int process_scene(rsd_job_ctx *c, int64_t id, double base, double span, c
         for (int i = 0; i < n; i += DECODE_BATCH) {
                 int bad = i, cnt = RSD_MIN(DECODE_BATCH, n - i);
                 k = decode_frames(s, id, i, cnt, m.width, m.height, depth, color, &bad);
+                scene_meta now;
+                if (k == -ENOENT && load_meta(s, id, &now) == -ENOENT) {
+                        r = rsd_job_fail(c, -ESTALE, "scene %lld was deleted while it was processed", (long long)id);
+                        goto out;
+                }
                 if (k < 0) {
                         r = rsd_job_fail(c, k, "scene %lld: frame %d cannot be read: %s", (long long)id, bad,
                                          k == -ENOENT ? "missing" : strerror(-k));

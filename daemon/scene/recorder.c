@@ -350,15 +350,18 @@ static void recorder_take_frame(rsd_recorder *r, const rsd_frame *f) {
         }
 }
 
-int rsd_recorder_start(rsd_daemon *d, const rsd_record_params *p, int64_t *ret_scene_id) {
+int rsd_recorder_start(rsd_daemon *d, const rsd_record_params *p, int64_t *ret_scene_id, bool *ret_storage) {
+        *ret_storage = false;
         rsd_camera *cam = d->camera;
         if (!cam || !cam->ops->is_attached(cam))
                 return -ENODEV;
         if (d->recorder)
                 return -EBUSY;
         int k = 0;
-        if (!d->camera_db_id && (k = rsd_daemon_register_camera(d)) < 0)
+        if (!d->camera_db_id && (k = rsd_daemon_register_camera(d)) < 0) {
+                *ret_storage = true;
                 return k;
+        }
         rsd_camera_info info;
         rsd_intrinsics intr;
         rsd_camera_controls ctl = {0};
@@ -373,8 +376,10 @@ int rsd_recorder_start(rsd_daemon *d, const rsd_record_params *p, int64_t *ret_s
                 .frames_requested = p->frames,
         };
         int64_t id;
-        if ((k = rsd_store_scene_create(d->store, &n, &id)) < 0)
+        if ((k = rsd_store_scene_create(d->store, &n, &id)) < 0) {
+                *ret_storage = true;
                 return k;
+        }
         rsd_recorder *r = calloc(1, sizeof(*r));
         if (!r) {
                 rsd_store_scene_finish(d->store, id, "failed", "out of memory", 0);

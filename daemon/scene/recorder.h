@@ -17,9 +17,10 @@ typedef struct rsd_record_params {
         rsd_camera_mode mode;        /* a declared mode, already resolved */
 } rsd_record_params;
 
-/* On success d->recorder is set and *ret_scene_id holds the new scene. Errors:
- * -ENODEV no camera, -EBUSY already recording, storage errors as negative errno. */
-int rsd_recorder_start(rsd_daemon *d, const rsd_record_params *p, int64_t *ret_scene_id);
+/* On success d->recorder is set and *ret_scene_id holds the new scene. Errors: -ENODEV no
+ * camera, -EBUSY already recording, else the camera's or the database's error as negative
+ * errno, with *ret_storage telling which (the RPC maps them to different codes). */
+int rsd_recorder_start(rsd_daemon *d, const rsd_record_params *p, int64_t *ret_scene_id, bool *ret_storage);
 /* Ends the recording as failed with reason (cancel, shutdown). No-op if none. */
 void rsd_recorder_abort(rsd_daemon *d, const char *reason);
 /* Camera events while recording. */

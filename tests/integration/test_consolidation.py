@@ -270,6 +270,28 @@ class Consolidation(RsdTestCase):
                 c.call("scene.import", params)
             self.assertEqual(e.exception.code, code, params)
 
+    def test_scene_deleted_while_processed(self):
+        """Deleting a scene whose processing is queued or running: the job ends failed or, if
+        it was quicker, done; either way no result lands on another scene, and ids are never
+        reused."""
+        d = self.start_daemon(fps=30)
+        c = self.client(d)
+        c.call("events.subscribe")
+        sid = self.record(c, 60)
+        job = c.call("scene.process", {"id": sid})["job_id"]
+        c.call("scene.delete", {"id": sid})
+        st, _ = self.wait_job(c, job)
+        self.assertIn(st["state"], ("failed", "done"), st)
+        if st["state"] == "failed":
+            self.assertRegex(st["error"], "(?i)deleted|no longer exists", st)
+        new = self.record(c, 5)
+        self.assertGreater(new, sid, "a scene id was reused")
+        self.assertIsNone(c.call("scene.get", {"id": new})["processing"])
+        with self.assertRaises(rsdtest.RpcError) as e:
+            c.call("scene.gt", {"id": new})
+        self.assertEqual(e.exception.code, INVALID_STATE)
+        self.assertEqual(rsdtest.db_query(d.db, "SELECT count(*) AS n FROM scene_gt")[0]["n"], 0)
+
     def test_import_thesis_layout(self):
         d = self.start_daemon()
         c = self.client(d)

@@ -110,6 +110,28 @@ class CrashRecovery(RsdTestCase):
         self.assertIn(c.call("scene.get", {"id": sid})["state"], ("complete", "rejected"))
         self.assertEqual(db_integrity(d.db), ["ok"])
 
+    def test_interrupted_import_is_removed(self):
+        """An import is all or nothing: one a crash interrupted (its scene still 'recording'
+        with an import: source) is deleted at the next start, a recording is marked failed."""
+        d = self.start_daemon()
+        sid, _, _, _ = self.record(d, frames=3, label="kept")
+        d.stop()
+        import sqlite3
+        db = sqlite3.connect(d.db)
+        db.execute("UPDATE scenes SET state = 'recording', source = 'import:export' WHERE id = ?", (sid,))
+        cam = db.execute("SELECT camera_id FROM scenes WHERE id = ?", (sid,)).fetchone()[0]
+        db.execute("INSERT INTO scenes (label, camera_id, width, height, fps, fx, fy, cx, cy, baseline_m, "
+                   "depth_scale, state, frames_requested, created_at) VALUES ('rec', ?, 4, 4, 30, 1, 1, 1, 1, "
+                   "0.05, 0.001, 'recording', 10, '2026-01-01T00:00:00.000Z')", (cam,))
+        rec = db.execute("SELECT max(id) FROM scenes").fetchone()[0]
+        db.commit()
+        db.close()
+        d.start()
+        self.assertIsNone(db_scene(d.db, sid), "the interrupted import is still there")
+        self.assertEqual(db_frame_count(d.db, sid), 0)
+        self.assertEqual(db_scene(d.db, rec)["state"], "failed")
+        self.assertEqual(db_integrity(d.db), ["ok"])
+
 
 if __name__ == "__main__":
     rsdtest.main(needs_imaging=False)
