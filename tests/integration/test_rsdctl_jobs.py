@@ -5,7 +5,7 @@ One daemon with a scripted motion disturbance (--sim-disturb motion@20+5) record
 scene with `rsdctl scene record` and processes it with `rsdctl scene process` (class
 fixture); the tests check what rsdctl prints and writes, and that the consolidation
 rejected exactly the disturbed frames. Imports: the scene's own export, the RealSense .bag
-sample ($RSD_BAG, default <RSD_SOURCE_DIR>/../shared/data/realsense/...), and a directory
+sample ($RSD_BAG, default <RSD_SOURCE_DIR>/tests/data/realsense/...), and a directory
 whose depth PNG is 8-bit (must fail, naming the file)."""
 import sys
 
@@ -32,8 +32,8 @@ DISTURB = "motion@20+5"
 DISTURBED = set(range(20, 25))
 LABEL = "it-jobs"
 BAG_NAME = "single_depth_color_640x480.bag"
-BAG = os.environ.get("RSD_BAG") or os.path.join(os.path.dirname(rsdtest.SOURCE_DIR), "shared", "data",
-                                                "realsense", BAG_NAME)
+# the real D435 sample travels with the tests (tests/data/realsense, Apache-2.0)
+BAG = os.environ.get("RSD_BAG") or os.path.join(rsdtest.SOURCE_DIR, "tests", "data", "realsense", BAG_NAME)
 FINISHED = ("done", "failed", "cancelled")
 
 
