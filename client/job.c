@@ -102,6 +102,33 @@ int job_not_done(const cJSON *final, const char *what) {
         return EXIT_DAEMON;
 }
 
+/* The job id of a scene.import / scene.process result, or -1 after a message. */
+static int64_t job_id_of(const rpc_msg *m, const char *method) {
+        int64_t id = json_int(m->result, "job_id", -1);
+        if (id < 0)
+                fprintf(stderr, "rsdctl: protocol error: %s returned no job_id\n", method);
+        return id;
+}
+
+int start_job(rpc_client *c, const char *method, cJSON *params, rpc_msg **ret_m, int64_t *ret_job) {
+        *ret_job = 0;
+        int r = rpc_call(c, method, params, ret_m);
+        if (r != 0)
+                return call_failed(c, r);
+        int64_t job = job_id_of(*ret_m, method);
+        if (job < 0)
+                return EXIT_CONNECT;
+        if (arg_no_wait) {
+                if (arg_json)
+                        print_json((*ret_m)->result);
+                else
+                        printf("%" PRId64 "\n", job);
+                return EXIT_OK;
+        }
+        *ret_job = job;
+        return EXIT_OK;
+}
+
 /* ---- waiting ---- */
 
 /* Asks the daemon to cancel what we wait for ("scene.cancel" or "job.cancel"); noun names

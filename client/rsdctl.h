@@ -124,6 +124,9 @@ typedef enum job_sigint {
  * error, result}; state done, failed or cancelled), or the exit status of a failure
  * (reported on stderr). title: "import job 3". */
 int wait_job(rpc_client *c, int64_t id, const char *title, job_sigint on_sigint, cJSON **ret);
+/* Calls a method that queues a job (params taken). Returns an exit status; *ret_job is the
+ * job to wait for, or 0 when there is none to wait for (--no-wait: printed already). */
+int start_job(rpc_client *c, const char *method, cJSON *params, rpc_msg **ret_m, int64_t *ret_job);
 /* Asks the daemon to cancel what rsdctl waits for: method "scene.cancel" or "job.cancel",
  * noun "scene" or "job" for messages. Returns 0 to keep waiting, or an exit status. */
 int send_cancel_request(rpc_client *c, progress *p, const char *method, const char *noun, int64_t id);

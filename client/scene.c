@@ -798,14 +798,6 @@ static int connect_for_job(rpc_client **ret) {
         return EXIT_OK;
 }
 
-/* The job id of a scene.import / scene.process result, or -1 after a message. */
-static int64_t job_id_of(const rpc_msg *m, const char *method) {
-        int64_t id = json_int(m->result, "job_id", -1);
-        if (id < 0)
-                fprintf(stderr, "rsdctl: protocol error: %s returned no job_id\n", method);
-        return id;
-}
-
 static bool notes_enabled(void) {
         return progress_mode_pick(arg_progress, true) != PROGRESS_OFF;
 }
@@ -835,24 +827,10 @@ int verb_scene_import(_unused_ int argc, char **argv) {
                 r = oom();
                 goto finish;
         }
-        r = rpc_call(c, "scene.import", params, &m);
-        if (r != 0) {
-                r = call_failed(c, r);
+        int64_t job;
+        r = start_job(c, "scene.import", params, &m, &job);
+        if (r != EXIT_OK || job == 0)   /* failed, or --no-wait and printed */
                 goto finish;
-        }
-        int64_t job = job_id_of(m, "scene.import");
-        if (job < 0) {
-                r = EXIT_CONNECT;
-                goto finish;
-        }
-        if (arg_no_wait) {
-                if (arg_json)
-                        print_json(m->result);
-                else
-                        printf("%" PRId64 "\n", job);
-                r = EXIT_OK;
-                goto finish;
-        }
         m = rpc_msg_free(m);
         if (notes_enabled()) {
                 char *e = str_escape(path);
@@ -924,24 +902,10 @@ int verb_scene_process(int argc, char **argv) {
                 r = oom();
                 goto finish;
         }
-        r = rpc_call(c, "scene.process", params, &m);
-        if (r != 0) {
-                r = call_failed(c, r);
+        int64_t job;
+        r = start_job(c, "scene.process", params, &m, &job);
+        if (r != EXIT_OK || job == 0)   /* failed, or --no-wait and printed */
                 goto finish;
-        }
-        int64_t job = job_id_of(m, "scene.process");
-        if (job < 0) {
-                r = EXIT_CONNECT;
-                goto finish;
-        }
-        if (arg_no_wait) {
-                if (arg_json)
-                        print_json(m->result);
-                else
-                        printf("%" PRId64 "\n", job);
-                r = EXIT_OK;
-                goto finish;
-        }
         if (notes_enabled()) {
                 const cJSON *ids = cJSON_GetObjectItemCaseSensitive(m->result, "scenes"), *x;
                 char list[160] = "";
