@@ -180,7 +180,11 @@ typedef struct rsd_noise_model rsd_noise_model;
  * -EINVAL on n_ids < 0, -ENOMEM. */
 int rsd_noise_model_new(rsd_noise_camera_kind cam, const char *const *ids, int n_ids,
                         rsd_noise_model **ret);
-/* Same from "id,id,..." (spaces ignored; empty list is a model with no effects). */
+/* The model a user starts from (rsdctl model create without --effects). */
+#define RSD_NOISE_DEFAULT_EFFECTS "axial_noise,invalid_band,occlusion_shadow,random_dropout"
+
+/* Same from "id,id,..." (spaces ignored; empty list is a model with no effects; the token
+ * "default" stands for RSD_NOISE_DEFAULT_EFFECTS). */
 int rsd_noise_model_new_from_list(rsd_noise_camera_kind cam, const char *list, rsd_noise_model **ret);
 void rsd_noise_model_free(rsd_noise_model *m);
 

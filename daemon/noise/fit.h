@@ -18,20 +18,49 @@
  *   - a pixel whose prediction has no valid component (p = 1, bias pushing the match out)
  *     contributes only the clamped Bernoulli term.
  *
- * OPTIMIZER. Bounded coordinate descent: each free parameter in turn is minimised by a
- * golden-section search over a local bracket (widened while the minimum sits on its edge), in
- * log space when the parameter's lower bound is > 0 (scales), linearly otherwise. Sweeps
- * repeat until no parameter moves by more than xtol of its (transformed) range, or max_sweeps.
- * No step is ever accepted that raises the NLL. Deterministic (no randomness, fixed order).
+ * OPTIMIZER. Sweeps of two phases, in transformed coordinates t (log space when the
+ * parameter's lower bound is > 0 (scales), linear otherwise):
+ *   1. Fisher scoring with Levenberg–Marquardt damping: per pixel, forward differences
+ *      (1e-6 of each transformed range) of the predicted (p, μ, v) give the gradient g of the
+ *      NLL and its expected information F = Σ Jᵀ diag(n/(p(1−p)), n_v/v, n_v/(2v²)) J. The
+ *      damped step (F + λ·diag F) δ = −g is projected onto the bounds; the minimum of the
+ *      parabola through f(0), g·δ and f(δ) corrects its length where F misjudges the
+ *      curvature (a misspecified model). Iterates until a step moves no parameter by more
+ *      than xtol of its range or gains less than 1e-9 nats per pixel-frame. Left out of it:
+ *      parameters whose step crosses a per-pixel threshold (invalid_band's margin: p jumps by
+ *      > 0.02; not differentiated again in that fit), that carry no information at the
+ *      current point (a std entering squared at 0), and those at a bound pushing outwards.
+ *   2. A coordinate pass over every free parameter, each on a local bracket: those with a
+ *      usable derivative are probed at ±10·xtol and searched (golden section, widened while the
+ *      minimum sits on the bracket's edge) only if a probe is lower; the others are probed at
+ *      ±½ and ±1 bracket half-widths (0.1 of the range at first) and searched likewise.
+ *   Sweeps repeat until the coordinate pass moves no parameter by more than 10·xtol of its
+ *   range, or a sweep gains less than 1e-10 nats per pixel-frame (a direction the data do not
+ *   determine), or max_sweeps. No step is accepted that does not lower the NLL by more than
+ *   its rounding noise (1e-11 of |NLL| + Σn). Deterministic (no randomness, fixed order); see
+ *   EVALUATION for threads.
  *
- * CONFIDENCE INTERVALS. The Hessian of the total NLL (not per pixel-frame) at the optimum by
- * central differences in natural units, over the free parameters that are not at a bound;
- * the covariance is its inverse (marginal intervals, correlations accounted for). If it is
- * not positive definite, each parameter falls back to its own curvature (conditional
- * intervals, marginal = false). 95% CI = value ± 1.96·se, clipped to the bounds. A
- * parameter at a bound uses its own one-sided curvature. A non-positive curvature gives the
- * whole bound range (not identified by the data). Assumes independent pixels and frames, so
- * with spatially/temporally correlated real noise the intervals are too narrow.
+ * EVALUATION. The pixels of the selected scenes are cut into fixed blocks of 4096; each pass
+ * computes one partial sum per block on a small thread pool (rsd_fit_options.threads, by
+ * default the online CPUs, at most 8) and adds the partials in block order, so results are
+ * bit-identical for any thread count. A coordinate search caches per pixel the composed
+ * output of the effects it does not vary and re-runs only the varied effect (for a
+ * dropout-only effect, only the Bernoulli term). The derivatives re-run only the perturbed
+ * effect on the others' composed output. Both rely on the composition rule of effects.h
+ * (effects only add to or, for the grid and the mixture, as the single writer set the
+ * accumulators; they never read them). The cached and the full evaluation differ only by
+ * floating-point summation order.
+ *
+ * CONFIDENCE INTERVALS. From the expected information F above (t units, converted to natural
+ * units with dx/dt), over the free parameters that are not at a bound and have a usable
+ * derivative; the covariance is its inverse (marginal intervals, correlations accounted for).
+ * If it is not positive definite, each such parameter falls back to its own information
+ * (conditional intervals, marginal = false). The other free parameters (at a bound, or
+ * threshold-like) use the NLL's own curvature along them by differences of 1e-3 of the value
+ * (one-sided at a bound). 95% CI = value ± 1.96·se, clipped to the bounds. A non-positive
+ * curvature gives the whole bound range (not identified by the data). Assumes independent
+ * pixels and frames, so with spatially/temporally correlated real noise the intervals are too
+ * narrow.
  *
  * Functions return 0 or a negative errno. */
 #pragma once
@@ -110,15 +139,22 @@ typedef struct rsd_fit_nll {
 } rsd_fit_nll;
 
 /* NLL of the model's current parameters on the scenes with use[s] true (use NULL: all).
- * -EINVAL (no pixel-frames selected). */
+ * -EINVAL (no pixel-frames selected). Threaded as rsd_fit_model() (online CPUs, at most 8). */
 int rsd_fit_nll_eval(const rsd_noise_model *m, const rsd_fit_data *d, const bool *use,
                      rsd_fit_nll *ret);
+
+/* One pixel's two NLL terms (nats, summed over its frames) under a prediction, exactly as
+ * rsd_fit_nll_eval() adds them up; depth_scale is its scene's camera's. For per-pixel
+ * comparisons of models (diagnose.h). */
+void rsd_fit_pixel_nll(const rsd_pixel_pred *pr, const rsd_fit_pixel *x, double depth_scale,
+                       double *dropout, double *depth);
 
 typedef struct rsd_fit_options {
         const bool *use_scene;  /* per scene of the data; NULL: all (pass !is_val for training) */
         const bool *fixed;      /* per model parameter; true: not fitted. NULL: all free */
         int max_sweeps;         /* 100 */
         double xtol;            /* 1e-5 of each parameter's transformed range */
+        int threads;            /* 0: online CPUs, at most 8; 1: none besides the caller */
 } rsd_fit_options;
 
 void rsd_fit_options_init(rsd_fit_options *o);
@@ -140,9 +176,10 @@ typedef struct rsd_fit_result {
         rsd_fit_nll start;      /* at the starting parameters */
         rsd_fit_nll best;       /* at the optimum */
         int iterations;         /* sweeps */
-        int evaluations;        /* NLL evaluations, CI included */
-        bool converged;         /* xtol reached before max_sweeps */
-        bool marginal;          /* CIs from the inverse Hessian (else per-parameter curvature) */
+        int evaluations;        /* passes over the pixels (NLL, cached NLL, derivatives), CI
+                                 * included */
+        bool converged;         /* the OPTIMIZER's criteria met before max_sweeps */
+        bool marginal;          /* CIs from the inverse information (else per-parameter) */
 } rsd_fit_result;
 
 void rsd_fit_result_done(rsd_fit_result *r);

@@ -74,9 +74,20 @@ int rsd_noise_model_new(rsd_noise_camera_kind cam, const char *const *ids, int n
 int rsd_noise_model_new_from_list(rsd_noise_camera_kind cam, const char *list, rsd_noise_model **ret) {
         if (!list || !ret)
                 return -EINVAL;
-        char *buf = strdup(list);
+        char *buf;
+        /* expand "default" once; a second one is a duplicate either way */
+        const char *def = strstr(list, "default");
+        if (def && (def == list || def[-1] == ',' || def[-1] == ' ') &&
+            (def[7] == 0 || def[7] == ',' || def[7] == ' ')) {
+                size_t a = (size_t)(def - list), b = strlen(RSD_NOISE_DEFAULT_EFFECTS);
+                buf = malloc(strlen(list) + b + 1);
+                if (buf)
+                        sprintf(buf, "%.*s%s%s", (int)a, list, RSD_NOISE_DEFAULT_EFFECTS, def + 7);
+        } else
+                buf = strdup(list);
         if (!buf)
                 return -ENOMEM;
+        list = buf;
         int cap = 1;
         for (const char *p = list; *p; p++)
                 cap += *p == ',';

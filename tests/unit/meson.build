@@ -9,6 +9,7 @@ unit_tests = {
   'noise_features' : ['test_noise_features.c'],
   'noise_fit' : ['test_noise_fit.c'],
   'noise_compare' : ['test_noise_compare.c'],
+  'noise_diagnose' : ['test_noise_diagnose.c'],
 }
 foreach name, srcs : unit_tests
   exe = executable('test_' + name, srcs,
