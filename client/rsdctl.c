@@ -45,6 +45,9 @@ int64_t arg_frame = -1;
 bool arg_show_frames = false;
 bool arg_no_noise = false, arg_noise_png = false;
 const char *arg_job_state = NULL;
+const char *arg_camera = NULL, *arg_effects = NULL, *arg_candidates = NULL, *arg_params = NULL;
+const char *arg_scenes = NULL, *arg_val_scenes = NULL;
+int64_t arg_samples = -1, arg_max_pixels = -1;
 
 static const char *arg_socket = NULL;
 static bool arg_help = false, arg_version = false, arg_list_commands = false, arg_list_options = false;
@@ -317,6 +320,14 @@ enum {
         ARG_NO_NOISE,
         ARG_NOISE_PNG,
         ARG_JOB_STATE,
+        ARG_CAMERA,
+        ARG_EFFECTS,
+        ARG_CANDIDATES,
+        ARG_SCENES,
+        ARG_VAL_SCENES,
+        ARG_SAMPLES,
+        ARG_MAX_PIXELS,
+        ARG_PARAMS,
 };
 
 typedef struct option_def {
@@ -403,6 +414,45 @@ static const option_def export_options[] = {
 static const option_def job_list_options[] = {
         { "state", 0, required_argument, ARG_JOB_STATE, "STATE",
           "Only jobs in STATE: queued, running, done,\nfailed or cancelled" },
+};
+
+static const option_def model_create_options[] = {
+        { "camera", 0, required_argument, ARG_CAMERA, "MODEL", "D435 (the default) or D415: the camera's\nparameter defaults and bounds" },
+        { "effects", 0, required_argument, ARG_EFFECTS, "LIST",
+          "Effect ids, comma-separated (default:\naxial_noise,invalid_band,occlusion_shadow,\nrandom_dropout; "
+          "'rsdctl model effects' lists\nthem)" },
+};
+
+static const option_def model_effects_options[] = {
+        { "camera", 0, required_argument, ARG_CAMERA, "MODEL", "Show the defaults and bounds of D435 (the\ndefault) or D415" },
+};
+
+#define MODEL_JOB_OPTIONS \
+        { "samples", 0, required_argument, ARG_SAMPLES, "M", "Sampled frames per pixel for the CRPS score\n(2..256, default 16)" }, \
+        { "no-wait", 0, no_argument, ARG_NO_WAIT, NULL, "Print the job id and return at once" }
+
+static const option_def model_fit_options[] = {
+        { "scenes", 0, required_argument, ARG_SCENES, "ID,...", "Fit and validate on these scenes (default:\nevery processed scene)" },
+        { "label", 0, required_argument, ARG_LABEL, "LABEL", "Use the processed scenes with this label" },
+        { "val-scenes", 0, required_argument, ARG_VAL_SCENES, "ID,...",
+          "Hold out these scenes for validation (default:\n20% of the scenes, chosen by a hash of their\nids: "
+          "the same scenes give the same split)" },
+        { "max-pixels", 0, required_argument, ARG_MAX_PIXELS, "N",
+          "Pixels per training scene the likelihood uses\n(a seeded random subset; default 40000)" },
+        MODEL_JOB_OPTIONS,
+};
+
+static const option_def model_compare_options[] = {
+        { "scenes", 0, required_argument, ARG_SCENES, "ID,...", "Score on these scenes (default: the version's\nheld-out scenes)" },
+        { "label", 0, required_argument, ARG_LABEL, "LABEL", "Score on the processed scenes with this label" },
+        MODEL_JOB_OPTIONS,
+};
+
+static const option_def model_diagnose_options[] = {
+        { "candidates", 0, required_argument, ARG_CANDIDATES, "LIST",
+          "Try only these effects (default: every\nphysical effect of the library the model lacks)" },
+        { "max-pixels", 0, required_argument, ARG_MAX_PIXELS, "N", "Pixels per scene (default 40000)" },
+        MODEL_JOB_OPTIONS,
 };
 
 static int verb_status(int argc, char **argv);
@@ -601,6 +651,111 @@ static const verb verbs[] = {
                         "\"bytes\"}). Ctrl-C stops between two files. 'rsdctl scene import DIR' reads such\n"
                         "a directory back.\n",
                 OPTIONS(export_options),
+        },
+        {
+                .name = "model effects", .run = verb_model_effects, .min_args = 0, .max_args = 0,
+                .args = "",
+                .summary = "List the library's noise effects",
+                .description =
+                        "Lists every effect a noise model can be made of: its id, what it acts on (dropout,\n"
+                        "noise, bias, mixture), the per-pixel features it reads, its parameters and the\n"
+                        "physical cause in one sentence. --json adds units, defaults, bounds and sources.\n",
+                OPTIONS(model_effects_options),
+        },
+        {
+                .name = "model create", .run = verb_model_create, .min_args = 1, .max_args = 1,
+                .args = "NAME",
+                .summary = "Create a noise model (version 1)",
+                .description =
+                        "Creates a physical noise model from named effects at the camera's default\n"
+                        "parameters. NAME: 1-64 letters, digits, '_', '.', '-'. Fit it with 'model fit'.\n",
+                OPTIONS(model_create_options),
+        },
+        {
+                .name = "model list", .run = verb_model_list, .min_args = 0, .max_args = 0,
+                .args = "",
+                .summary = "List noise models",
+                .description = "Lists the models with camera, newest version, newest fitted version, its held-out\n"
+                               "score and the effects.\n",
+        },
+        {
+                .name = "model show", .run = verb_model_show, .min_args = 1, .max_args = 1,
+                .args = "NAME[@VERSION]",
+                .summary = "Show a model's effects, parameters and scores",
+                .description = "Shows a version of the model (NAME@3: version 3; default the newest): its effects, each parameter with its 95% confidence\n"
+                               "interval, unit and default, the scenes it was fitted and validated on, and its\n"
+                               "held-out scores.\n",
+        },
+        {
+                .name = "model delete", .run = verb_model_delete, .min_args = 1, .max_args = 1,
+                .args = "NAME",
+                .summary = "Delete a model with all its versions and results",
+        },
+        {
+                .name = "model add-effect", .run = verb_model_add_effect, .min_args = 2, .max_args = 2,
+                .args = "NAME EFFECT",
+                .summary = "Add an effect (a new version; fit it next)",
+                .description = "Makes a new version with EFFECT added at its default parameters; the other\n"
+                               "parameters keep their fitted values. Then run 'model fit NAME'.\n",
+        },
+        {
+                .name = "model remove-effect", .run = verb_model_remove_effect, .min_args = 2, .max_args = 2,
+                .args = "NAME EFFECT",
+                .summary = "Remove an effect (a new version; fit it next)",
+        },
+        {
+                .name = "model fit", .run = verb_model_fit, .min_args = 1, .max_args = 1,
+                .args = "NAME[@VERSION]",
+                .summary = "Fit a model to recorded scenes (a new version)",
+                .description =
+                        "Fits a version (NAME@3: version 3; default the newest): every parameter by\n"
+                        "maximum likelihood (Bernoulli for dropout, Gaussian for the depth of valid\n"
+                        "returns) on the per-pixel statistics of the training scenes, with 95% confidence\n"
+                        "intervals from the likelihood's curvature; then scores the result on held-out\n"
+                        "scenes (split by scene). The fit is stored as a new version. Scenes must be\n"
+                        "processed ('scene process').\n",
+                OPTIONS(model_fit_options),
+        },
+        {
+                .name = "model compare", .run = verb_model_compare, .min_args = 1, .max_args = 1,
+                .args = "NAME[@VERSION]",
+                .summary = "Score a model against measured frames",
+                .description =
+                        "Scores a version (NAME@3; default the newest) on held-out scenes: dropout log-loss, Brier and calibration\n"
+                        "error; depth-noise NLL, z-scores and |ln sigma ratio|; and the combined score, the\n"
+                        "CRPS with dropout as a point mass at 0 m, computed from sampled frames (so any\n"
+                        "generator is scored alike; lower is better). Shows the bins where the loss\n"
+                        "concentrates; --json has every stratified table and the calibration table; the\n"
+                        "error maps are in the report.\n",
+                OPTIONS(model_compare_options),
+        },
+        {
+                .name = "model diagnose", .run = verb_model_diagnose, .min_args = 1, .max_args = 1,
+                .args = "NAME[@VERSION]",
+                .summary = "Find the physical effect a fitted model is missing",
+                .description =
+                        "For every library effect the model (NAME@3; default its newest fitted version) lacks: adds it alone, refits on the training\n"
+                        "scenes and measures the gain in held-out likelihood (an honest ablation), with a\n"
+                        "bootstrap over scene tiles for its uncertainty. Ranks the candidates, names the\n"
+                        "one that helps significantly (the verdict, or none), shows the evidence and the\n"
+                        "residual structure no candidate explains.\n",
+                OPTIONS(model_diagnose_options),
+        },
+        {
+                .name = "model history", .run = verb_model_history, .min_args = 1, .max_args = 1,
+                .args = "NAME",
+                .summary = "Show every version and its held-out error",
+                .description = "Lists the versions with the change that made each and its held-out scores, and\n"
+                               "charts the score of the fitted versions: the error falling.\n",
+        },
+        {
+                .name = "model report", .run = verb_model_report, .min_args = 2, .max_args = 2,
+                .args = "NAME OUT.html",
+                .summary = "Write a self-contained HTML report of a model",
+                .description =
+                        "Writes one HTML page (no external files): the history chart, the diagnosis with its\n"
+                        "evidence plots, fitted parameters, calibration, stratified tables and error maps\n"
+                        "of the newest comparison.\n",
         },
         {
                 .name = "job list", .run = verb_job_list, .min_args = 0, .max_args = 0,
@@ -1054,6 +1209,34 @@ static int handle_option(int c, const char *vn) {
                 return 0;
         case ARG_NOISE_PNG:
                 arg_noise_png = true;
+                return 0;
+        case ARG_CAMERA:
+                if (strcmp(optarg, "D415") && strcmp(optarg, "D435"))
+                        return usage_error(vn, "invalid --camera '%s' (expected D415 or D435)", optarg);
+                arg_camera = optarg;
+                return 0;
+        case ARG_EFFECTS:
+                arg_effects = optarg;
+                return 0;
+        case ARG_PARAMS:
+                arg_params = optarg;
+                return 0;
+        case ARG_CANDIDATES:
+                arg_candidates = optarg;
+                return 0;
+        case ARG_SCENES:
+                arg_scenes = optarg;
+                return 0;
+        case ARG_VAL_SCENES:
+                arg_val_scenes = optarg;
+                return 0;
+        case ARG_SAMPLES:
+                if (parse_int(optarg, 2, 256, &arg_samples) < 0)
+                        return usage_error(vn, "invalid --samples '%s' (expected 2..256)", optarg);
+                return 0;
+        case ARG_MAX_PIXELS:
+                if (parse_int(optarg, 100, 10000000, &arg_max_pixels) < 0)
+                        return usage_error(vn, "invalid --max-pixels '%s' (expected 100..10000000)", optarg);
                 return 0;
         case ARG_JOB_STATE: {
                 static const char *const states[] = { "queued", "running", "done", "failed", "cancelled" };

@@ -47,6 +47,10 @@ extern int64_t arg_frame;                                   /* scene render; -1:
 extern bool arg_show_frames;                                /* scene show --frames */
 extern bool arg_no_noise, arg_noise_png;                    /* scene export */
 extern const char *arg_job_state;                           /* job list */
+extern const char *arg_camera, *arg_effects, *arg_candidates; /* model */
+extern const char *arg_params;                              /* model create: "name=value,..." */
+extern const char *arg_scenes, *arg_val_scenes;             /* model: "ID,ID,..." */
+extern int64_t arg_samples, arg_max_pixels;    /* model; -1: not given */
 
 /* Connects to the daemon, or prints why not (naming the socket, suggesting how to start
  * rsdd) and returns the exit status: EXIT_CONNECT, or EXIT_USAGE for "status". */
@@ -90,6 +94,25 @@ int verb_scene_render(int argc, char **argv);
 int verb_scene_delete(int argc, char **argv);
 int verb_scene_cancel(int argc, char **argv);
 int verb_scene_export(int argc, char **argv);
+
+/* Verbs of model.c */
+int verb_model_effects(int argc, char **argv);
+int verb_model_create(int argc, char **argv);
+int verb_model_list(int argc, char **argv);
+int verb_model_show(int argc, char **argv);
+int verb_model_delete(int argc, char **argv);
+int verb_model_add_effect(int argc, char **argv);
+int verb_model_remove_effect(int argc, char **argv);
+int verb_model_history(int argc, char **argv);
+int verb_model_fit(int argc, char **argv);
+int verb_model_compare(int argc, char **argv);
+int verb_model_diagnose(int argc, char **argv);
+int verb_model_report(int argc, char **argv);
+
+/* Connects and, unless --no-wait, subscribes to job events with Ctrl-C trapped to cancel. */
+int connect_for_job(rpc_client **ret);
+/* Progress notes on stderr are wanted. */
+bool notes_enabled(void);
 
 /* Verbs of job.c */
 int verb_job_list(int argc, char **argv);

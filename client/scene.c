@@ -780,7 +780,7 @@ finish:
 
 /* Connects and, unless --no-wait, subscribes to job events (before the job exists, so
  * that none of its events can be missed) with Ctrl-C trapped to cancel it. */
-static int connect_for_job(rpc_client **ret) {
+int connect_for_job(rpc_client **ret) {
         rpc_client *c = NULL;
         int r = connect_daemon(&c, false);
         if (r != EXIT_OK)
@@ -798,7 +798,7 @@ static int connect_for_job(rpc_client **ret) {
         return EXIT_OK;
 }
 
-static bool notes_enabled(void) {
+bool notes_enabled(void) {
         return progress_mode_pick(arg_progress, true) != PROGRESS_OFF;
 }
 

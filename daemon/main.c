@@ -14,6 +14,8 @@
 #include "common/util.h"
 #include "daemon/daemon.h"
 #include "daemon/jobs/jobs.h"
+#include "daemon/model/model_jobs.h"
+#include "daemon/noise/effects.h"
 #include "daemon/notify.h"
 #include "daemon/rpc.h"
 #include "daemon/scene/process.h"
@@ -67,16 +69,39 @@ static void help(void) {
                "                           drop@START+COUNT (frames lost); unplug@FRAME[:MS] and\n"
                "                           error@FRAME fire once, in the first recording reaching FRAME\n"
                "  --sim-replug-ms MS       after an unplug, re-attach after MS ms (default 1000; -1 never)\n"
+               "  --sim-effects LIST       take the depth noise from the effect library instead of the\n"
+               "                           built-in simulation: effect ids, comma-separated; \"default\"\n"
+               "                           is the default model's set (%s),\n"
+               "                           e.g. default,low_albedo_dropout (--list-effects shows them)\n"
+               "  --sim-effect-params LIST parameter overrides for --sim-effects, e.g.\n"
+               "                           low_albedo_dropout.i50=0.1,axial_noise.s=0.12\n"
+               "  --list-effects           print the effect library (id, parameters, cause) and exit\n"
                "\n"
                "Signals: SIGTERM and SIGINT stop the daemon cleanly (a recording in progress is marked\n"
                "failed). systemd: Type=notify (READY=1, STATUS=, STOPPING=1, WATCHDOG=1).\n"
-               "Logs go to stderr with syslog priority prefixes (<3> error ... <7> debug).\n");
+               "Logs go to stderr with syslog priority prefixes (<3> error ... <7> debug).\n",
+               RSD_NOISE_DEFAULT_EFFECTS);
+}
+
+/* The effect library, for --sim-effects users: one block per effect. */
+static void list_effects(void) {
+        for (int i = 0; i < rsd_effect_count(); i++) {
+                const rsd_effect_desc *e = rsd_effect_at(i);
+                printf("%s%s\n  %s\n", e->id, e->baseline ? " (naive baseline)" : "", e->cause);
+                for (int j = 0; j < e->n_params; j++) {
+                        const rsd_effect_param *p = &e->params[j];
+                        printf("  %s.%s [%s] D415 %g (%g..%g), D435 %g (%g..%g)\n", e->id, p->name, p->unit,
+                               p->def[RSD_NOISE_D415], p->lo[RSD_NOISE_D415], p->hi[RSD_NOISE_D415],
+                               p->def[RSD_NOISE_D435], p->lo[RSD_NOISE_D435], p->hi[RSD_NOISE_D435]);
+                }
+        }
 }
 
 enum {
         ARG_SOCKET = 0x100, ARG_DB, ARG_DB_MAX, ARG_CAMERA, ARG_MAX_LINE, ARG_QUEUE_LIMIT, ARG_MAX_CLIENTS,
         ARG_LIST_METHODS, ARG_VERSION, ARG_SIM_MODEL, ARG_SIM_SEED, ARG_SIM_WIDTH, ARG_SIM_HEIGHT,
         ARG_SIM_FPS, ARG_SIM_SCENE_PER_REC, ARG_SIM_DISTURB, ARG_SIM_REPLUG,
+        ARG_SIM_EFFECTS, ARG_SIM_EFFECT_PARAMS, ARG_LIST_EFFECTS,
 };
 
 static int parse_size(const char *s, const char *opt, unsigned long long min, unsigned long long max,
@@ -114,9 +139,13 @@ static int parse_args(int argc, char **argv, rsd_options *o) {
                 {"sim-scene-per-recording", no_argument, NULL, ARG_SIM_SCENE_PER_REC},
                 {"sim-disturb", required_argument, NULL, ARG_SIM_DISTURB},
                 {"sim-replug-ms", required_argument, NULL, ARG_SIM_REPLUG},
+                {"sim-effects", required_argument, NULL, ARG_SIM_EFFECTS},
+                {"sim-effect-params", required_argument, NULL, ARG_SIM_EFFECT_PARAMS},
+                {"list-effects", no_argument, NULL, ARG_LIST_EFFECTS},
                 {0},
         };
         unsigned long long v;
+        const char *sim_effects = NULL, *sim_effect_params = NULL;
         int c, k;
         while ((c = getopt_long(argc, argv, "vh", opts, NULL)) >= 0) {
                 switch (c) {
@@ -196,6 +225,9 @@ static int parse_args(int argc, char **argv, rsd_options *o) {
                         o->sim.replug_after_ms = (int)ms;
                         break;
                 }
+                case ARG_SIM_EFFECTS: sim_effects = optarg; break;
+                case ARG_SIM_EFFECT_PARAMS: sim_effect_params = optarg; break;
+                case ARG_LIST_EFFECTS: list_effects(); return 0;
                 default:
                         fprintf(stderr, "Try 'rsdd --help'.\n");
                         return -EINVAL;
@@ -204,6 +236,21 @@ static int parse_args(int argc, char **argv, rsd_options *o) {
         if (optind < argc) {
                 fprintf(stderr, "rsdd: unexpected argument \"%s\"; try 'rsdd --help'\n", argv[optind]);
                 return -EINVAL;
+        }
+        if (sim_effect_params && !sim_effects) {
+                fprintf(stderr, "rsdd: --sim-effect-params needs --sim-effects\n");
+                return -EINVAL;
+        }
+        if (sim_effects) {
+                char err[160];
+                /* after the loop: the defaults and bounds depend on --sim-model */
+                k = rsd_sim_options_set_noise(&o->sim, sim_effects, sim_effect_params, err, sizeof(err));
+                if (k < 0) {
+                        fprintf(stderr, "rsdd: --sim-effects \"%s\"%s%s%s: %s\n", sim_effects,
+                                sim_effect_params ? " --sim-effect-params \"" : "",
+                                sim_effect_params ? sim_effect_params : "", sim_effect_params ? "\"" : "", err);
+                        return -EINVAL;
+                }
         }
         return 1;
 }
@@ -421,6 +468,9 @@ int main(int argc, char **argv) {
         static const rsd_job_kind job_kinds[] = {
                 {"import", rsd_import_run},
                 {"process", rsd_process_run},
+                {"model_fit", rsd_model_fit_run},
+                {"model_compare", rsd_model_compare_run},
+                {"model_diagnose", rsd_model_diagnose_run},
         };
         if (rsd_jobs_new(d, job_kinds, RSD_ARRAY_SIZE(job_kinds), &d->jobs) < 0)
                 goto out;

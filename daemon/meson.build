@@ -2,6 +2,7 @@ subdir('device')
 subdir('consolidate')
 subdir('import')
 subdir('noise')
+subdir('model')
 
 # Everything of rsdd but main(), so unit tests link the same code.
 rsdd_lib = static_library('rsdd-core',
@@ -10,7 +11,7 @@ rsdd_lib = static_library('rsdd-core',
   'scene/recorder.c', 'scene/process.c', 'scene/import.c', 'scene/render.c',
   'jobs/jobs.c',
   'image/image.cpp',
-  device_sources, consolidate_sources, import_sources, noise_sources,
+  device_sources, consolidate_sources, import_sources, noise_sources, model_sources,
   schema_c,
   include_directories : inc,
   dependencies : [rsd_common_dep, uv_dep, sqlite_dep, opencv_dep, m_dep, thread_dep, import_deps])

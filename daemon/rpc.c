@@ -13,6 +13,7 @@
 #include "daemon/image/image.h"
 #include "daemon/import/npy.h"
 #include "daemon/jobs/jobs.h"
+#include "daemon/model/model_rpc.h"
 #include "daemon/scene/process.h"
 #include "daemon/scene/recorder.h"
 #include "daemon/scene/render.h"
@@ -33,7 +34,7 @@ typedef struct rsd_method {
 
 /* ---- parameters ---- */
 
-static int param_int(rsd_reply *r, const cJSON *params, const char *name, bool required, int64_t def,
+int rsd_rpc_param_int(rsd_reply *r, const cJSON *params, const char *name, bool required, int64_t def,
                      int64_t min, int64_t max, int64_t *out) {
         const cJSON *v = params ? cJSON_GetObjectItemCaseSensitive(params, name) : NULL;
         if (!v || cJSON_IsNull(v)) {
@@ -51,7 +52,7 @@ static int param_int(rsd_reply *r, const cJSON *params, const char *name, bool r
         return 0;
 }
 
-static int param_str(rsd_reply *r, const cJSON *params, const char *name, size_t max_len, const char **out) {
+int rsd_rpc_param_str(rsd_reply *r, const cJSON *params, const char *name, size_t max_len, const char **out) {
         const cJSON *v = params ? cJSON_GetObjectItemCaseSensitive(params, name) : NULL;
         *out = NULL;
         if (!v || cJSON_IsNull(v))
@@ -65,7 +66,7 @@ static int param_str(rsd_reply *r, const cJSON *params, const char *name, size_t
         return 0;
 }
 
-static int param_bool(rsd_reply *r, const cJSON *params, const char *name, bool def, bool *out) {
+int rsd_rpc_param_bool(rsd_reply *r, const cJSON *params, const char *name, bool def, bool *out) {
         const cJSON *v = params ? cJSON_GetObjectItemCaseSensitive(params, name) : NULL;
         if (!v || cJSON_IsNull(v)) {
                 *out = def;
@@ -90,7 +91,7 @@ static int check_param_names(rsd_reply *r, const rsd_method *m, const cJSON *par
         return 0;
 }
 
-static int storage_error(rsd_daemon *d, rsd_reply *r, int k, const char *what) {
+int rsd_rpc_storage_error(rsd_daemon *d, rsd_reply *r, int k, const char *what) {
         log_error_errno(k, "%s: %m (%s)", what, rsd_store_errmsg(d->store));
         return rsd_reply_error(r, RSD_RPC_STORAGE, "%s: %s", what, rsd_store_errmsg(d->store));
 }
@@ -151,7 +152,7 @@ static int m_daemon_status(rsd_daemon *d, rsd_client *c, const cJSON *params, rs
         cJSON *counts;
         int k = rsd_store_scene_counts_json(d->store, &counts);
         if (k < 0)
-                return storage_error(d, r, k, "cannot count scenes");
+                return rsd_rpc_storage_error(d, r, k, "cannot count scenes");
         cJSON_AddItemToObject(o, "scenes", counts);
         cJSON *jobs = cJSON_AddObjectToObject(o, "jobs");
         cJSON_AddNumberToObject(jobs, "running", d->jobs ? rsd_jobs_running(d->jobs) : 0);
@@ -187,7 +188,7 @@ static int m_device_list(rsd_daemon *d, rsd_client *c, const cJSON *params, rsd_
 
 static int m_device_info(rsd_daemon *d, rsd_client *c, const cJSON *params, rsd_reply *r) {
         const char *serial;
-        if (param_str(r, params, "serial", 64, &serial) < 0)
+        if (rsd_rpc_param_str(r, params, "serial", 64, &serial) < 0)
                 return r->error_code;
         if (!d->camera)
                 return rsd_reply_error(r, RSD_RPC_NO_CAMERA, "no camera source is configured");
@@ -243,11 +244,11 @@ static int m_device_info(rsd_daemon *d, rsd_client *c, const cJSON *params, rsd_
 static int m_scene_record(rsd_daemon *d, rsd_client *c, const cJSON *params, rsd_reply *r) {
         int64_t frames, w, h, fps;
         const char *label;
-        if (param_int(r, params, "frames", false, 200, 1, 10000, &frames) < 0 ||
-            param_str(r, params, "label", 200, &label) < 0 ||
-            param_int(r, params, "width", false, 0, 1, 8192, &w) < 0 ||
-            param_int(r, params, "height", false, 0, 1, 8192, &h) < 0 ||
-            param_int(r, params, "fps", false, 0, 1, 1000, &fps) < 0)
+        if (rsd_rpc_param_int(r, params, "frames", false, 200, 1, 10000, &frames) < 0 ||
+            rsd_rpc_param_str(r, params, "label", 200, &label) < 0 ||
+            rsd_rpc_param_int(r, params, "width", false, 0, 1, 8192, &w) < 0 ||
+            rsd_rpc_param_int(r, params, "height", false, 0, 1, 8192, &h) < 0 ||
+            rsd_rpc_param_int(r, params, "fps", false, 0, 1, 1000, &fps) < 0)
                 return r->error_code;
         if (d->stopping)
                 return rsd_reply_error(r, RSD_RPC_SHUTTING_DOWN, "rsdd is stopping");
@@ -274,7 +275,7 @@ static int m_scene_record(rsd_daemon *d, rsd_client *c, const cJSON *params, rsd
         bool storage;
         int k = rsd_recorder_start(d, &p, &id, &storage);
         if (k < 0 && storage)
-                return storage_error(d, r, k, "cannot start the recording");
+                return rsd_rpc_storage_error(d, r, k, "cannot start the recording");
         if (k == -ENODEV)
                 return rsd_reply_error(r, RSD_RPC_NO_CAMERA, "the camera is not attached");
         if (k == -EBUSY)
@@ -292,7 +293,7 @@ static int m_scene_record(rsd_daemon *d, rsd_client *c, const cJSON *params, rsd
 }
 
 static int get_scene_id(rsd_reply *r, const cJSON *params, int64_t *id) {
-        return param_int(r, params, "id", true, 0, 1, INT64_C(1) << 53, id);
+        return rsd_rpc_param_int(r, params, "id", true, 0, 1, INT64_C(1) << 53, id);
 }
 
 static int m_scene_cancel(rsd_daemon *d, rsd_client *c, const cJSON *params, rsd_reply *r) {
@@ -304,7 +305,7 @@ static int m_scene_cancel(rsd_daemon *d, rsd_client *c, const cJSON *params, rsd
         if (k == -ENOENT)
                 return rsd_reply_error(r, RSD_RPC_NOT_FOUND, "no scene %lld", (long long)id);
         if (k < 0)
-                return storage_error(d, r, k, "cannot read the scene");
+                return rsd_rpc_storage_error(d, r, k, "cannot read the scene");
         if (!d->recorder || rsd_recorder_scene_id(d->recorder) != id)
                 return rsd_reply_error(r, RSD_RPC_INVALID_STATE, "scene %lld is not recording (it is %s)",
                                        (long long)id, state);
@@ -320,9 +321,9 @@ static const char *const scene_states[] = {"recording", "complete", "rejected", 
 static int m_scene_list(rsd_daemon *d, rsd_client *c, const cJSON *params, rsd_reply *r) {
         const char *label, *state;
         int64_t limit, offset;
-        if (param_str(r, params, "label", 200, &label) < 0 || param_str(r, params, "state", 32, &state) < 0 ||
-            param_int(r, params, "limit", false, 1000, 1, 10000, &limit) < 0 ||
-            param_int(r, params, "offset", false, 0, 0, INT32_MAX, &offset) < 0)
+        if (rsd_rpc_param_str(r, params, "label", 200, &label) < 0 || rsd_rpc_param_str(r, params, "state", 32, &state) < 0 ||
+            rsd_rpc_param_int(r, params, "limit", false, 1000, 1, 10000, &limit) < 0 ||
+            rsd_rpc_param_int(r, params, "offset", false, 0, 0, INT32_MAX, &offset) < 0)
                 return r->error_code;
         if (state) {
                 bool ok = false;
@@ -333,7 +334,7 @@ static int m_scene_list(rsd_daemon *d, rsd_client *c, const cJSON *params, rsd_r
                                                "parameter \"state\" must be recording, complete, rejected or failed");
         }
         int k = rsd_store_scene_list_json(d->store, label, state, (int)limit, (int)offset, &r->result);
-        return k < 0 ? storage_error(d, r, k, "cannot list scenes") : 0;
+        return k < 0 ? rsd_rpc_storage_error(d, r, k, "cannot list scenes") : 0;
 }
 
 static int m_scene_get(rsd_daemon *d, rsd_client *c, const cJSON *params, rsd_reply *r) {
@@ -350,7 +351,7 @@ static int m_scene_get(rsd_daemon *d, rsd_client *c, const cJSON *params, rsd_re
                 k = rsd_store_scene_frames_json(d->store, id, &frames);
         if (k < 0) {
                 cJSON_Delete(processing);
-                return storage_error(d, r, k, "cannot read the scene");
+                return rsd_rpc_storage_error(d, r, k, "cannot read the scene");
         }
         cJSON_AddItemToObject(r->result, "processing", processing);
         cJSON_ReplaceItemInObjectCaseSensitive(r->result, "frames", frames);
@@ -368,7 +369,7 @@ static int m_scene_delete(rsd_daemon *d, rsd_client *c, const cJSON *params, rsd
         if (k == -ENOENT)
                 return rsd_reply_error(r, RSD_RPC_NOT_FOUND, "no scene %lld", (long long)id);
         if (k < 0)
-                return storage_error(d, r, k, "cannot delete the scene");
+                return rsd_rpc_storage_error(d, r, k, "cannot delete the scene");
         log_info("scene %lld: deleted", (long long)id);
         rsd_daemon_emit(d, RSD_TOPIC_SCENE, "scene.state", rsd_scene_state_params(id, "deleted", NULL));
         r->result = cJSON_CreateObject();
@@ -380,7 +381,7 @@ static int load_scene(rsd_daemon *d, rsd_reply *r, int64_t id, cJSON **ret) {
         int k = rsd_store_scene_json(d->store, id, true, ret);
         if (k == -ENOENT)
                 return rsd_reply_error(r, RSD_RPC_NOT_FOUND, "no scene %lld", (long long)id);
-        return k < 0 ? storage_error(d, r, k, "cannot read the scene") : 0;
+        return k < 0 ? rsd_rpc_storage_error(d, r, k, "cannot read the scene") : 0;
 }
 
 static double num(const cJSON *o, const char *path1, const char *path2) {
@@ -505,10 +506,10 @@ static int m_scene_export(rsd_daemon *d, rsd_client *c, const cJSON *params, rsd
         int64_t id, start, count;
         bool want_noise, noise_png;
         if (get_scene_id(r, params, &id) < 0 ||
-            param_int(r, params, "start", false, 0, 0, INT32_MAX, &start) < 0 ||
-            param_int(r, params, "count", false, 16, 1, EXPORT_MAX_COUNT, &count) < 0 ||
-            param_bool(r, params, "noise", true, &want_noise) < 0 ||
-            param_bool(r, params, "noise_png", false, &noise_png) < 0)
+            rsd_rpc_param_int(r, params, "start", false, 0, 0, INT32_MAX, &start) < 0 ||
+            rsd_rpc_param_int(r, params, "count", false, 16, 1, EXPORT_MAX_COUNT, &count) < 0 ||
+            rsd_rpc_param_bool(r, params, "noise", true, &want_noise) < 0 ||
+            rsd_rpc_param_bool(r, params, "noise_png", false, &noise_png) < 0)
                 return r->error_code;
         cJSON *scene;
         if (load_scene(d, r, id, &scene) < 0)
@@ -555,7 +556,7 @@ static int m_scene_export(rsd_daemon *d, rsd_client *c, const cJSON *params, rsd
                 if (k < 0) {
                         if (processed)
                                 rsd_scene_gt_free(&g);
-                        return storage_error(d, r, k, "cannot read a frame");
+                        return rsd_rpc_storage_error(d, r, k, "cannot read a frame");
                 }
                 cJSON *f = cJSON_CreateObject();
                 cJSON_AddNumberToObject(f, "index", b.index);
@@ -585,7 +586,7 @@ static int m_scene_export(rsd_daemon *d, rsd_client *c, const cJSON *params, rsd
 
 static int m_scene_frame(rsd_daemon *d, rsd_client *c, const cJSON *params, rsd_reply *r) {
         int64_t id, index;
-        if (get_scene_id(r, params, &id) < 0 || param_int(r, params, "index", true, 0, 0, INT32_MAX, &index) < 0)
+        if (get_scene_id(r, params, &id) < 0 || rsd_rpc_param_int(r, params, "index", true, 0, 0, INT32_MAX, &index) < 0)
                 return r->error_code;
         rsd_frame_blobs b;
         int k = rsd_store_frame_get(d->store, id, (int)index, &b);
@@ -593,7 +594,7 @@ static int m_scene_frame(rsd_daemon *d, rsd_client *c, const cJSON *params, rsd_
                 return rsd_reply_error(r, RSD_RPC_NOT_FOUND, "no frame %lld in scene %lld", (long long)index,
                                        (long long)id);
         if (k < 0)
-                return storage_error(d, r, k, "cannot read the frame");
+                return rsd_rpc_storage_error(d, r, k, "cannot read the frame");
         cJSON *o = cJSON_CreateObject();
         r->result = o;
         cJSON_AddNumberToObject(o, "scene_id", (double)id);
@@ -671,7 +672,7 @@ static int param_real(rsd_reply *r, const cJSON *params, const char *name, doubl
         return 0;
 }
 
-static int no_jobs(rsd_daemon *d, rsd_reply *r) {
+int rsd_rpc_no_jobs(rsd_daemon *d, rsd_reply *r) {
         if (d->stopping)
                 return rsd_reply_error(r, RSD_RPC_SHUTTING_DOWN, "rsdd is stopping");
         if (!d->jobs)
@@ -679,11 +680,11 @@ static int no_jobs(rsd_daemon *d, rsd_reply *r) {
         return 0;
 }
 
-static int submitted(rsd_daemon *d, rsd_reply *r, int k, int64_t job_id) {
+int rsd_rpc_submitted(rsd_daemon *d, rsd_reply *r, int k, int64_t job_id) {
         if (k == -ENOBUFS)
                 return rsd_reply_error(r, RSD_RPC_BUSY, "too many jobs are queued");
         if (k < 0)
-                return storage_error(d, r, k, "cannot queue the job");
+                return rsd_rpc_storage_error(d, r, k, "cannot queue the job");
         r->result = cJSON_CreateObject();
         cJSON_AddNumberToObject(r->result, "job_id", (double)job_id);
         cJSON_AddStringToObject(r->result, "state", "queued");
@@ -692,8 +693,8 @@ static int submitted(rsd_daemon *d, rsd_reply *r, int k, int64_t job_id) {
 
 static int m_scene_import(rsd_daemon *d, rsd_client *c, const cJSON *params, rsd_reply *r) {
         const char *path, *label, *format;
-        if (param_str(r, params, "path", 4000, &path) < 0 || param_str(r, params, "label", 200, &label) < 0 ||
-            param_str(r, params, "format", 16, &format) < 0 || no_jobs(d, r) < 0)
+        if (rsd_rpc_param_str(r, params, "path", 4000, &path) < 0 || rsd_rpc_param_str(r, params, "label", 200, &label) < 0 ||
+            rsd_rpc_param_str(r, params, "format", 16, &format) < 0 || rsd_rpc_no_jobs(d, r) < 0)
                 return r->error_code;
         if (!path)
                 return rsd_reply_error(r, RSD_RPC_INVALID_PARAMS, "missing parameter \"path\"");
@@ -712,20 +713,20 @@ static int m_scene_import(rsd_daemon *d, rsd_client *c, const cJSON *params, rsd
         cJSON_AddStringToObject(p, "format", format ? format : "auto");
         int64_t id = 0;
         int k = rsd_jobs_submit(d->jobs, "import", p, 0, &id);
-        return submitted(d, r, k, id);
+        return rsd_rpc_submitted(d, r, k, id);
 }
 
 static int m_scene_process(rsd_daemon *d, rsd_client *c, const cJSON *params, rsd_reply *r) {
         int64_t id = 0, max_frames = 0, min_kept = -1, close_d = -1;
         bool all = false;
         cJSON *p = cJSON_CreateObject();
-        if (param_int(r, params, "id", false, 0, 1, INT64_C(1) << 53, &id) < 0 ||
-            param_bool(r, params, "all", false, &all) < 0 ||
-            param_int(r, params, "max_frames", false, 0, 1, 100000, &max_frames) < 0 ||
-            param_int(r, params, "min_kept", false, -1, 0, 100000, &min_kept) < 0 ||
-            param_int(r, params, "close_diameter", false, -1, 0, 101, &close_d) < 0 ||
+        if (rsd_rpc_param_int(r, params, "id", false, 0, 1, INT64_C(1) << 53, &id) < 0 ||
+            rsd_rpc_param_bool(r, params, "all", false, &all) < 0 ||
+            rsd_rpc_param_int(r, params, "max_frames", false, 0, 1, 100000, &max_frames) < 0 ||
+            rsd_rpc_param_int(r, params, "min_kept", false, -1, 0, 100000, &min_kept) < 0 ||
+            rsd_rpc_param_int(r, params, "close_diameter", false, -1, 0, 101, &close_d) < 0 ||
             param_real(r, params, "motion_threshold", 0, 255, p) < 0 ||
-            param_real(r, params, "motion_max_fraction", 0, 1, p) < 0 || no_jobs(d, r) < 0) {
+            param_real(r, params, "motion_max_fraction", 0, 1, p) < 0 || rsd_rpc_no_jobs(d, r) < 0) {
                 cJSON_Delete(p);
                 return r->error_code;
         }
@@ -749,7 +750,7 @@ static int m_scene_process(rsd_daemon *d, rsd_client *c, const cJSON *params, rs
                 }
                 if (k < 0) {
                         cJSON_Delete(p);
-                        return storage_error(d, r, k, "cannot read the scene");
+                        return rsd_rpc_storage_error(d, r, k, "cannot read the scene");
                 }
                 if (strcmp(state, "complete") != 0 && strcmp(state, "rejected") != 0) {
                         cJSON_Delete(p);
@@ -763,7 +764,7 @@ static int m_scene_process(rsd_daemon *d, rsd_client *c, const cJSON *params, rs
                         int k = rsd_store_scene_list_json(d->store, NULL, pass ? "rejected" : "complete", 10000, 0, &list);
                         if (k < 0) {
                                 cJSON_Delete(p);
-                                return storage_error(d, r, k, "cannot list scenes");
+                                return rsd_rpc_storage_error(d, r, k, "cannot list scenes");
                         }
                         const cJSON *e;
                         cJSON_ArrayForEach(e, cJSON_GetObjectItem(list, "scenes"))
@@ -778,7 +779,7 @@ static int m_scene_process(rsd_daemon *d, rsd_client *c, const cJSON *params, rs
         cJSON *ids_copy = cJSON_Duplicate(ids, 1);
         int64_t job = 0;
         int k = rsd_jobs_submit(d->jobs, "process", p, id, &job);
-        if (submitted(d, r, k, job) < 0) {
+        if (rsd_rpc_submitted(d, r, k, job) < 0) {
                 cJSON_Delete(ids_copy);
                 return r->error_code;
         }
@@ -796,7 +797,7 @@ static int load_gt(rsd_daemon *d, rsd_reply *r, int64_t id, rsd_scene_gt *g) {
         if (k == -ENOENT)
                 return rsd_reply_error(r, RSD_RPC_INVALID_STATE, "scene %lld is not processed (scene.process)",
                                        (long long)id);
-        return k < 0 ? storage_error(d, r, k, "cannot read the scene's ground truth") : 0;
+        return k < 0 ? rsd_rpc_storage_error(d, r, k, "cannot read the scene's ground truth") : 0;
 }
 
 /* Attaches a copy of an array. */
@@ -849,7 +850,7 @@ static int m_scene_gt(rsd_daemon *d, rsd_client *c, const cJSON *params, rsd_rep
 static int m_scene_noise(rsd_daemon *d, rsd_client *c, const cJSON *params, rsd_reply *r) {
         int64_t id, index;
         rsd_scene_gt g;
-        if (get_scene_id(r, params, &id) < 0 || param_int(r, params, "index", true, 0, 0, INT32_MAX, &index) < 0 ||
+        if (get_scene_id(r, params, &id) < 0 || rsd_rpc_param_int(r, params, "index", true, 0, 0, INT32_MAX, &index) < 0 ||
             load_gt(d, r, id, &g) < 0)
                 return r->error_code;
         size_t n = (size_t)g.width * g.height;
@@ -905,7 +906,7 @@ static int m_scene_noise(rsd_daemon *d, rsd_client *c, const cJSON *params, rsd_
 static int m_scene_render(rsd_daemon *d, rsd_client *c, const cJSON *params, rsd_reply *r) {
         int64_t id, index;
         rsd_scene_gt g;
-        if (get_scene_id(r, params, &id) < 0 || param_int(r, params, "index", false, -1, 0, INT32_MAX, &index) < 0 ||
+        if (get_scene_id(r, params, &id) < 0 || rsd_rpc_param_int(r, params, "index", false, -1, 0, INT32_MAX, &index) < 0 ||
             load_gt(d, r, id, &g) < 0)
                 return r->error_code;
         rsd_scene_gt_free(&g);
@@ -930,8 +931,8 @@ static const char *const job_states[] = {"queued", "running", "done", "failed", 
 static int m_job_list(rsd_daemon *d, rsd_client *c, const cJSON *params, rsd_reply *r) {
         const char *state;
         int64_t limit;
-        if (param_str(r, params, "state", 16, &state) < 0 || param_int(r, params, "limit", false, 100, 1, 10000, &limit) < 0 ||
-            no_jobs(d, r) < 0)
+        if (rsd_rpc_param_str(r, params, "state", 16, &state) < 0 || rsd_rpc_param_int(r, params, "limit", false, 100, 1, 10000, &limit) < 0 ||
+            rsd_rpc_no_jobs(d, r) < 0)
                 return r->error_code;
         bool ok = !state;
         for (size_t i = 0; state && i < RSD_ARRAY_SIZE(job_states); i++)
@@ -940,22 +941,22 @@ static int m_job_list(rsd_daemon *d, rsd_client *c, const cJSON *params, rsd_rep
                 return rsd_reply_error(r, RSD_RPC_INVALID_PARAMS, "parameter \"state\" must be queued, running, done, "
                                        "failed or cancelled");
         int k = rsd_jobs_list_json(d->jobs, state, (int)limit, &r->result);
-        return k < 0 ? storage_error(d, r, k, "cannot list jobs") : 0;
+        return k < 0 ? rsd_rpc_storage_error(d, r, k, "cannot list jobs") : 0;
 }
 
 static int m_job_get(rsd_daemon *d, rsd_client *c, const cJSON *params, rsd_reply *r) {
         int64_t id;
-        if (param_int(r, params, "id", true, 0, 1, INT64_C(1) << 53, &id) < 0 || no_jobs(d, r) < 0)
+        if (rsd_rpc_param_int(r, params, "id", true, 0, 1, INT64_C(1) << 53, &id) < 0 || rsd_rpc_no_jobs(d, r) < 0)
                 return r->error_code;
         int k = rsd_jobs_get_json(d->jobs, id, &r->result);
         if (k == -ENOENT)
                 return rsd_reply_error(r, RSD_RPC_NOT_FOUND, "no job %lld", (long long)id);
-        return k < 0 ? storage_error(d, r, k, "cannot read the job") : 0;
+        return k < 0 ? rsd_rpc_storage_error(d, r, k, "cannot read the job") : 0;
 }
 
 static int m_job_cancel(rsd_daemon *d, rsd_client *c, const cJSON *params, rsd_reply *r) {
         int64_t id;
-        if (param_int(r, params, "id", true, 0, 1, INT64_C(1) << 53, &id) < 0 || no_jobs(d, r) < 0)
+        if (rsd_rpc_param_int(r, params, "id", true, 0, 1, INT64_C(1) << 53, &id) < 0 || rsd_rpc_no_jobs(d, r) < 0)
                 return r->error_code;
         int k = rsd_jobs_cancel(d->jobs, id);
         if (k == -ENOENT)
@@ -963,9 +964,9 @@ static int m_job_cancel(rsd_daemon *d, rsd_client *c, const cJSON *params, rsd_r
         if (k == -EALREADY)
                 return rsd_reply_error(r, RSD_RPC_INVALID_STATE, "job %lld has ended already", (long long)id);
         if (k < 0)
-                return storage_error(d, r, k, "cannot cancel the job");
+                return rsd_rpc_storage_error(d, r, k, "cannot cancel the job");
         k = rsd_jobs_get_json(d->jobs, id, &r->result);
-        return k < 0 ? storage_error(d, r, k, "cannot read the job") : 0;
+        return k < 0 ? rsd_rpc_storage_error(d, r, k, "cannot read the job") : 0;
 }
 
 static const rsd_method methods[] = {
@@ -989,6 +990,19 @@ static const rsd_method methods[] = {
         {"job.get",          m_job_get,          {"id"}},
         {"job.cancel",       m_job_cancel,       {"id"}},
         {"events.subscribe", m_events_subscribe, {"topics"}},
+        {"model.effects",    rsd_rpc_model_effects, {"camera"}},
+        {"model.create",     rsd_rpc_model_create,  {"name", "camera", "effects", "params"}},
+        {"model.list",       rsd_rpc_model_list,    {NULL}},
+        {"model.get",        rsd_rpc_model_get,     {"name", "version"}},
+        {"model.delete",     rsd_rpc_model_delete,  {"name"}},
+        {"model.add_effect", rsd_rpc_model_add_effect, {"name", "effect"}},
+        {"model.remove_effect", rsd_rpc_model_remove_effect, {"name", "effect"}},
+        {"model.history",    rsd_rpc_model_history, {"name"}},
+        {"model.fit",        rsd_rpc_model_fit,     {"name", "version", "scenes", "label", "val_scenes", "max_pixels",
+                                                     "samples"}},
+        {"model.compare",    rsd_rpc_model_compare, {"name", "version", "scenes", "label", "samples"}},
+        {"model.diagnose",   rsd_rpc_model_diagnose, {"name", "version", "candidates", "max_pixels"}},
+        {"model.result",     rsd_rpc_model_result,  {"name", "kind", "version", "maps"}},
 };
 
 const char *rsd_rpc_method_name(int i) {

@@ -10,6 +10,9 @@
 #include <strings.h>
 
 #include "common/util.h"
+#include "daemon/noise/effects.h"
+#include "daemon/noise/features.h"
+#include "daemon/noise/fit.h"
 
 /* The real D4xx depth mode table (USB 3). */
 static const rsd_camera_mode sim_modes[] = {
@@ -58,6 +61,12 @@ typedef struct rsd_sim_camera {
         uint32_t rec_scene_index;   /* of the current / last recording */
         rsd_sim_render *render;     /* clean render of scene at render->view's size */
         rsd_sim_render *part;       /* scratch for motion frames, same view */
+        /* library truth (opt.noise_library): the model, and per render the clean depth and
+         * its features, built with the render on the threadpool */
+        rsd_noise_model *noise;
+        rsd_noise_camera noise_cam;
+        float *noise_clean;
+        rsd_pixel_features *noise_feat;
         uint16_t *depth;            /* frame buffers, buf_n pixels */
         uint8_t *color;
         size_t buf_n;
@@ -103,6 +112,65 @@ void rsd_sim_options_init(rsd_sim_options *o) {
                 .lighting_gain = 0.3,   /* lights dimmed: strong enough for the motion rule */
         };
         rsd_sim_effects_init(&o->effects);
+}
+
+static int sim_noise_model(const rsd_sim_options *o, rsd_sim_model model, rsd_noise_model **ret) {
+        rsd_noise_model *m;
+        int r;
+
+        r = rsd_noise_model_new_from_list(model == RSD_SIM_D415 ? RSD_NOISE_D415 : RSD_NOISE_D435,
+                                          o->noise_effects, &m);
+        if (r < 0)
+                return r;
+        r = rsd_noise_model_set_overrides(m, o->noise_overrides);
+        if (r < 0) {
+                rsd_noise_model_free(m);
+                return r;
+        }
+        *ret = m;
+        return 0;
+}
+
+int rsd_sim_options_set_noise(rsd_sim_options *o, const char *effects, const char *overrides,
+                              char *errbuf, size_t errlen) {
+        rsd_sim_options t = *o;
+        rsd_sim_model model = rsd_sim_model_from_string(o->model);
+        rsd_noise_model *m;
+        int r;
+
+        if (!effects)
+                effects = "default";
+        if (!overrides)
+                overrides = "";
+        if (strlen(effects) >= sizeof(t.noise_effects) || strlen(overrides) >= sizeof(t.noise_overrides))
+                return -ENAMETOOLONG;
+        if (model < 0)
+                return -EINVAL;
+        snprintf(t.noise_effects, sizeof(t.noise_effects), "%s", effects);
+        snprintf(t.noise_overrides, sizeof(t.noise_overrides), "%s", overrides);
+        t.noise_library = true;
+        /* validate now, so a typo is a start-up error and not a failed recording */
+        r = rsd_noise_model_new_from_list(RSD_NOISE_D435, effects, &m);
+        if (r < 0) {
+                if (errbuf)
+                        snprintf(errbuf, errlen, "%s", r == -ENOENT ? "unknown effect id (rsdd --list-effects lists them)"
+                                                       : r == -EEXIST ? "an effect is listed twice"
+                                                                      : "malformed effect list (expected id,id,...)");
+                return r;
+        }
+        rsd_noise_model_free(m);
+        r = sim_noise_model(&t, model, &m);
+        if (r < 0) {
+                if (errbuf)
+                        snprintf(errbuf, errlen, "%s",
+                                 r == -ENOENT   ? "an override names a parameter the effects do not have"
+                                 : r == -ERANGE ? "an override is outside the parameter's bounds"
+                                                : "malformed overrides (expected effect.param=value,...)");
+                return r;
+        }
+        rsd_noise_model_free(m);
+        *o = t;
+        return 0;
 }
 
 static bool is_blank(char c) {
@@ -328,8 +396,12 @@ struct sim_job {
         const rsd_sim_scene *scene;    /* reuse, or NULL: generate */
         rsd_sim_view view;
         rsd_sim_effects effects;
+        bool noise_library;
+        rsd_noise_camera_kind noise_kind;
         rsd_sim_scene *new_scene;      /* outputs */
         rsd_sim_render *render;
+        float *noise_clean;            /* with noise_library */
+        rsd_pixel_features *noise_feat;
         int r;
 };
 
@@ -344,6 +416,41 @@ static void sim_emit(rsd_sim_camera *s, rsd_camera_event ev, int err) {
 static bool sim_render_ready(const rsd_sim_camera *s, uint32_t idx, const rsd_camera_mode *m) {
         return s->scene && s->scene_index == idx && s->render && s->render->view.width == m->width &&
                s->render->view.height == m->height;
+}
+
+/* The features the library effects read, from the clean render: the same code and
+ * conversion the fitter applies to a proxy GT, so truth and model see the same inputs. No IR
+ * plane (the recorder stores depth and colour): low_albedo_dropout reads luma, as it does on
+ * recorded scenes. */
+static int sim_noise_features(sim_job *j) {
+        const rsd_sim_render *r = j->render;
+        size_t n = (size_t) r->view.width * (size_t) r->view.height;
+        rsd_features feat;
+        int k;
+
+        rsd_features_input in = {
+                .width = r->view.width, .height = r->view.height,
+                .depth_m = r->z, .color = r->color,
+                .fx = r->view.fx, .fy = r->view.fy, .cx = r->view.cx, .cy = r->view.cy,
+                .baseline_m = r->view.baseline_m,
+        };
+        k = rsd_features_compute(&in, NULL, &feat);
+        if (k < 0)
+                return k;
+        j->noise_clean = malloc(n * sizeof(float));
+        j->noise_feat = malloc(n * sizeof(rsd_pixel_features));
+        if (!j->noise_clean || !j->noise_feat) {
+                rsd_features_free(&feat);
+                return -ENOMEM;
+        }
+        memcpy(j->noise_clean, r->z, n * sizeof(float));
+        for (size_t i = 0; i < n; i++) {
+                rsd_fit_features_from_planes(&feat, i, &j->noise_feat[i]);
+                if (!(r->z[i] > 0))
+                        j->noise_feat[i].z = 1;     /* never read: no ground truth gives 0 */
+        }
+        rsd_features_free(&feat);
+        return 0;
 }
 
 static void sim_job_work(uv_work_t *req) {
@@ -362,6 +469,8 @@ static void sim_job_work(uv_work_t *req) {
         /* the scene is static: ray cast it once, frames only add noise */
         rsd_sim_render_scene(j->render, scene, NULL);
         rsd_sim_render_effects(j->render, &j->effects);
+        if (j->noise_library)
+                j->r = sim_noise_features(j);
 }
 
 static int sim_queue_job(rsd_sim_camera *s);
@@ -406,6 +515,22 @@ static int sim_job_install(rsd_sim_camera *s, sim_job *j) {
         rsd_sim_render_free(s->render);
         s->render = j->render;
         j->render = NULL;
+        free(s->noise_clean);
+        free(s->noise_feat);
+        s->noise_clean = j->noise_clean;
+        s->noise_feat = j->noise_feat;
+        j->noise_clean = NULL;
+        j->noise_feat = NULL;
+        if (s->noise) {
+                rsd_sim_view *v = &s->render->view;
+                s->noise_cam = (rsd_noise_camera) {
+                        .kind = j->noise_kind,
+                        .fx = v->fx, .fy = v->fy, .cx = v->cx, .cy = v->cy,
+                        .baseline_m = v->baseline_m,
+                        .width = v->width, .height = v->height,
+                        .depth_scale = v->depth_scale,
+                };
+        }
         if (j->new_scene) {
                 rsd_sim_scene_free(s->scene);
                 s->scene = j->new_scene;
@@ -426,6 +551,8 @@ static void sim_job_done(uv_work_t *req, int status) {
         r = sim_job_install(s, j);
         rsd_sim_render_free(j->render);
         rsd_sim_scene_free(j->new_scene);
+        free(j->noise_clean);
+        free(j->noise_feat);
         free(j);
 
         if (s->closing) {
@@ -456,6 +583,8 @@ static int sim_queue_job(rsd_sim_camera *s) {
         j->index = s->want_index;
         j->scene = s->scene && s->scene_index == s->want_index ? s->scene : NULL;
         j->effects = s->opt.effects;
+        j->noise_library = s->noise != NULL;
+        j->noise_kind = s->noise ? rsd_noise_model_camera(s->noise) : RSD_NOISE_D435;
         sim_view(s, s->want_mode.width, s->want_mode.height, &j->view);
         j->req.data = j;
         r = uv_queue_work(s->cam.loop, &j->req, sim_job_work, sim_job_done);
@@ -562,6 +691,12 @@ static int sim_produce(rsd_sim_camera *s, uint64_t k, uint32_t *ret_flags) {
                 flags |= RSD_FRAME_FLAG_DISTURBED;
         }
         rsd_sim_synthesize(s->render, &s->opt.effects, seed, gain, s->depth, s->color);
+        if (s->noise) {
+                int r = rsd_noise_model_sample(s->noise, &s->noise_cam, s->noise_clean, s->noise_feat,
+                                               rsd_hash64(seed ^ 0x70a5eull), s->depth);
+                if (r < 0)
+                        return r;
+        }
 
         if (motion) {
                 rsd_sim_sphere sp;
@@ -666,6 +801,9 @@ static void on_frame_timer(uv_timer_t *t) {
 }
 
 static void sim_free(rsd_sim_camera *s) {
+        rsd_noise_model_free(s->noise);
+        free(s->noise_clean);
+        free(s->noise_feat);
         rsd_sim_render_free(s->render);
         rsd_sim_render_free(s->part);
         rsd_sim_scene_free(s->scene);
@@ -735,11 +873,20 @@ int rsd_sim_camera_new(uv_loop_t *loop, const rsd_sim_options *o, rsd_camera **r
         snprintf(s->serial, sizeof(s->serial), "SIM%09llu",
                  (unsigned long long) (rsd_hash64(o->seed ^ 0x5e71a1ull) % 1000000000ull));
 
+        if (o->noise_library) {
+                r = sim_noise_model(o, model, &s->noise);
+                if (r < 0) {
+                        free(s);
+                        return r;
+                }
+        }
+
         s->default_mode = model == RSD_SIM_D415 ? (rsd_camera_mode) { 1280, 720, 30 }
                                                 : (rsd_camera_mode) { 848, 480, 30 };
         if (o->mode.width || o->mode.height || o->mode.fps) {
                 r = rsd_camera_find_mode(&s->cam, &o->mode, &s->default_mode);
                 if (r < 0) {
+                        rsd_noise_model_free(s->noise);
                         free(s);
                         return r;
                 }

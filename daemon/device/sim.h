@@ -52,6 +52,14 @@ typedef struct rsd_sim_options {
                                     * always catch up (deterministic frame sets for tests) */
         double lighting_gain;      /* 0.3: the lights dim, enough for the motion rule to see it */
         rsd_sim_effects effects;   /* noise model parameters (rsd_sim_effects_init defaults) */
+        /* Truth from the noise-effect library (daemon/noise/effects.h) instead of the built-in
+         * effects: depth frames are sampled by a model of these effects, whose parameters are
+         * the camera defaults changed by noise_overrides, from features of the clean render
+         * (computed exactly as the fitter computes them from a proxy GT). Colour and the
+         * moving sphere of motion disturbances still come from the built-in pass. */
+        bool noise_library;
+        char noise_effects[512];   /* "id,id,..." */
+        char noise_overrides[1024];/* "effect.param=value,..." */
         size_t n_disturb;
         rsd_sim_disturbance disturb[RSD_SIM_MAX_DISTURBANCES];
 } rsd_sim_options;
@@ -63,6 +71,11 @@ void rsd_sim_options_init(rsd_sim_options *o);
  * overflowing number, count 0, count/arg where not allowed), -E2BIG beyond
  * RSD_SIM_MAX_DISTURBANCES. On failure o is unchanged. */
 int rsd_sim_options_parse_disturb(rsd_sim_options *o, const char *spec);
+/* Switches o to library truth with these effects and overrides. -ENOENT (unknown effect),
+ * -EEXIST (duplicate), -EINVAL (syntax, unknown parameter), -ERANGE (outside bounds),
+ * -ENAMETOOLONG; errbuf (may be NULL) gets a sentence. o is unchanged on failure. */
+int rsd_sim_options_set_noise(rsd_sim_options *o, const char *effects, const char *overrides,
+                              char *errbuf, size_t errlen);
 const char *rsd_sim_disturbance_type_to_string(rsd_sim_disturbance_type t);
 rsd_sim_disturbance_type rsd_sim_disturbance_type_from_string(const char *s);
 

@@ -15,6 +15,7 @@ integration_tests = [
   ['test_storage_full', 120],
   ['test_watchdog', 120],
   ['test_consolidation', 240],
+  ['test_noise_model', 400],
 ]
 
 # tests/meson.build's test_env sets RSD_BUILD_DIR, RSD_SOURCE_DIR and the sanitizer options.
@@ -33,6 +34,27 @@ foreach t : integration_tests
     suite : 'integration',
     is_parallel : false,
     timeout : t[1],
+    env : integration_env,
+    depends : [rsdd, rsdctl],
+    workdir : meson.current_source_dir())
+endforeach
+
+# The report page rendered by headless Chromium (skipped without /usr/bin/chromium).
+test('test_report_render', python,
+  args : [files('test_report_render.py'), test_report_exe],
+  suite : 'integration',
+  timeout : 180,
+  env : integration_env,
+  workdir : meson.current_source_dir())
+
+# Hidden effect, one test per effect the simulator can produce (tests/integration/noiseloop.py
+# HIDDEN) plus the control "none". They may run side by side: each has its own daemon.
+foreach effect : ['low_albedo_dropout', 'grazing_dropout', 'specular_dropout', 'textureless_dropout',
+                  'range_limit', 'incidence_angle', 'edge_flying_pixels', 'none']
+  test('hidden_' + effect, python,
+    args : [files('test_hidden_effects.py'), effect],
+    suite : 'integration',
+    timeout : 400,
     env : integration_env,
     depends : [rsdd, rsdctl],
     workdir : meson.current_source_dir())

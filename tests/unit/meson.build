@@ -27,3 +27,10 @@ test('npy', executable('test_npy', 'test_npy.c', dependencies : [rsdd_dep], incl
 
 bench_consolidate = executable('bench_consolidate', '../bench/bench_consolidate.c',
   dependencies : [rsdd_dep], include_directories : inc)
+
+# The HTML report writer (client/report.c, built in here); its sample maps use the daemon's
+# colour map and PNG encoder. With an argument it writes the sample page, which
+# tests/integration/test_report_render.py renders.
+test_report_exe = executable('test_report', 'test_report.c', '../../client/report.c',
+  dependencies : [rsdd_dep], include_directories : inc)
+test('report', test_report_exe, suite : 'unit', env : test_env, timeout : 120)
