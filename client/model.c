@@ -488,6 +488,8 @@ int verb_model_fit(_unused_ int argc, char **argv) {
         cJSON *p = job_params("model fit", argv[0], true, &r);
         if (!p)
                 return r;
+        if (arg_gt)
+                cJSON_AddStringToObject(p, "gt", arg_gt);
         if (arg_val_scenes) {
                 cJSON *a = parse_id_list("model fit", "--val-scenes", arg_val_scenes, &r);
                 if (!a) {

@@ -45,7 +45,7 @@ int64_t arg_frame = -1;
 bool arg_show_frames = false;
 bool arg_no_noise = false, arg_noise_png = false;
 const char *arg_job_state = NULL;
-const char *arg_camera = NULL, *arg_effects = NULL, *arg_candidates = NULL, *arg_params = NULL;
+const char *arg_camera = NULL, *arg_effects = NULL, *arg_candidates = NULL, *arg_params = NULL, *arg_gt = NULL;
 const char *arg_scenes = NULL, *arg_val_scenes = NULL;
 int64_t arg_samples = -1, arg_max_pixels = -1;
 
@@ -328,6 +328,7 @@ enum {
         ARG_SAMPLES,
         ARG_MAX_PIXELS,
         ARG_PARAMS,
+        ARG_GT,
 };
 
 typedef struct option_def {
@@ -439,6 +440,9 @@ static const option_def model_fit_options[] = {
           "the same scenes give the same split)" },
         { "max-pixels", 0, required_argument, ARG_MAX_PIXELS, "N",
           "Pixels per training scene the likelihood uses\n(a seeded random subset; default 40000)" },
+        { "gt", 0, required_argument, ARG_GT, "proxy|truth",
+          "Measure against the proxy ground truth (the\ndefault) or, for simulated recordings, the\n"
+          "simulator's clean depth; compare and diagnose\nfollow the fit" },
         MODEL_JOB_OPTIONS,
 };
 
@@ -1217,6 +1221,11 @@ static int handle_option(int c, const char *vn) {
                 return 0;
         case ARG_EFFECTS:
                 arg_effects = optarg;
+                return 0;
+        case ARG_GT:
+                if (strcmp(optarg, "proxy") && strcmp(optarg, "truth"))
+                        return usage_error(vn, "invalid --gt '%s' (expected proxy or truth)", optarg);
+                arg_gt = optarg;
                 return 0;
         case ARG_PARAMS:
                 arg_params = optarg;

@@ -49,6 +49,7 @@ extern bool arg_no_noise, arg_noise_png;                    /* scene export */
 extern const char *arg_job_state;                           /* job list */
 extern const char *arg_camera, *arg_effects, *arg_candidates; /* model */
 extern const char *arg_params;                              /* model create: "name=value,..." */
+extern const char *arg_gt;                                  /* model fit: "proxy" or "truth" */
 extern const char *arg_scenes, *arg_val_scenes;             /* model: "ID,ID,..." */
 extern int64_t arg_samples, arg_max_pixels;    /* model; -1: not given */
 

@@ -999,9 +999,9 @@ static const rsd_method methods[] = {
         {"model.remove_effect", rsd_rpc_model_remove_effect, {"name", "effect"}},
         {"model.history",    rsd_rpc_model_history, {"name"}},
         {"model.fit",        rsd_rpc_model_fit,     {"name", "version", "scenes", "label", "val_scenes", "max_pixels",
-                                                     "samples"}},
-        {"model.compare",    rsd_rpc_model_compare, {"name", "version", "scenes", "label", "samples"}},
-        {"model.diagnose",   rsd_rpc_model_diagnose, {"name", "version", "candidates", "max_pixels"}},
+                                                     "samples", "gt"}},
+        {"model.compare",    rsd_rpc_model_compare, {"name", "version", "scenes", "label", "samples", "gt"}},
+        {"model.diagnose",   rsd_rpc_model_diagnose, {"name", "version", "candidates", "max_pixels", "gt"}},
         {"model.result",     rsd_rpc_model_result,  {"name", "kind", "version", "maps"}},
 };
 

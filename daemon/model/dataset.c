@@ -45,7 +45,8 @@ static int meta_load(rsd_store *s, rsd_noise_scene *sc) {
         return r;
 }
 
-int rsd_noise_scene_load(rsd_store *s, int64_t scene_id, rsd_noise_scene *sc, char *errbuf, size_t errlen) {
+int rsd_noise_scene_load(rsd_store *s, int64_t scene_id, rsd_noise_gt gt, rsd_noise_scene *sc, char *errbuf,
+                         size_t errlen) {
         rsd_scene_gt g;
         int k;
 
@@ -89,6 +90,23 @@ int rsd_noise_scene_load(rsd_store *s, int64_t scene_id, rsd_noise_scene *sc, ch
                         free(rgb);      /* a scene without usable colour: photometric features are NaN */
         }
         rsd_scene_gt_free(&g);
+        if (gt == RSD_NOISE_GT_TRUTH) {
+                int tw, th;
+                float *truth;
+                k = rsd_scene_truth_load(s, scene_id, &tw, &th, &truth);
+                if (k < 0 || tw != sc->width || th != sc->height) {
+                        if (k == 0)
+                                free(truth);
+                        snprintf(errbuf, errlen, "scene %lld has no simulator truth to use as ground truth (only "
+                                 "simulated recordings have one)", (long long)scene_id);
+                        rsd_noise_scene_free(sc);
+                        return k < 0 && k != -ENOENT ? k : -ENODATA;
+                }
+                free(sc->gt_m);
+                sc->gt_m = truth;
+                for (size_t i = 0; i < n; i++)
+                        sc->pixel_class[i] = truth[i] > 0 ? 1 : 0;   /* all of it is "measured" */
+        }
         for (size_t i = 0; i < n; i++)
                 sc->gt_pixels += sc->gt_m[i] > 0;
 

@@ -25,9 +25,19 @@ typedef struct rsd_noise_scene {
         size_t gt_pixels;               /* pixels with a GT depth */
 } rsd_noise_scene;
 
-/* -ENOENT: no such scene; -ENODATA: not processed (no proxy GT); -EINVAL: no kept frame;
- * storage errors as negative errnos. errbuf gets a sentence for the job's error. */
-int rsd_noise_scene_load(rsd_store *s, int64_t scene_id, rsd_noise_scene *ret, char *errbuf, size_t errlen);
+/* Which depth the residuals and features are taken against: the consolidation's proxy GT
+ * (what a real rig has), or the simulator's clean depth of a simulated recording (an
+ * independent GT: a median GT absorbs static errors such as edge fattening, effects.md §5.1). */
+typedef enum rsd_noise_gt {
+        RSD_NOISE_GT_PROXY,
+        RSD_NOISE_GT_TRUTH,
+} rsd_noise_gt;
+
+/* -ENOENT: no such scene; -ENODATA: not processed (no proxy GT), or no simulator truth for
+ * RSD_NOISE_GT_TRUTH; -EINVAL: no kept frame; storage errors as negative errnos. errbuf gets
+ * a sentence for the job's error. The scene must be processed either way (its kept frames). */
+int rsd_noise_scene_load(rsd_store *s, int64_t scene_id, rsd_noise_gt gt, rsd_noise_scene *ret, char *errbuf,
+                         size_t errlen);
 void rsd_noise_scene_free(rsd_noise_scene *sc);
 
 /* Calls fn for every kept frame (Z16, width·height) in index order; decodes in batches on

@@ -102,9 +102,19 @@ static int on_frame(const uint16_t *z16, int index, void *user) {
         return rsd_job_cancelled(s->prog->c) ? -ECANCELED : 0;
 }
 
+/* "gt": "proxy" (default) or "truth", from the job's params, else from the fit it builds on */
+static rsd_noise_gt job_gt(rsd_job_ctx *c) {
+        const char *g = param_string(rsd_job_params(c), "gt");
+        return g && strcmp(g, "truth") == 0 ? RSD_NOISE_GT_TRUTH : RSD_NOISE_GT_PROXY;
+}
+
+static const char *gt_name(rsd_job_ctx *c) {
+        return job_gt(c) == RSD_NOISE_GT_TRUTH ? "truth" : "proxy";
+}
+
 static int scene_load(rsd_job_ctx *c, int64_t id, rsd_noise_camera_kind kind, rsd_noise_scene *sc) {
         char err[256];
-        int k = rsd_noise_scene_load(rsd_job_store(c), id, sc, err, sizeof(err));
+        int k = rsd_noise_scene_load(rsd_job_store(c), id, job_gt(c), sc, err, sizeof(err));
         if (k < 0)
                 return rsd_job_fail(c, k, "%s", err);
         if (sc->camera_known && sc->cam.kind != kind) {
@@ -344,13 +354,16 @@ static int compare_scenes(rsd_job_ctx *c, const rsd_noise_model *m, const int64_
         return 0;
 }
 
-static cJSON *comparison_json(const rsd_model_version *v, const int64_t *ids, int n, int n_samples,
-                              const compare_out *o) {
+static const char *gt_name(rsd_job_ctx *c);
+
+static cJSON *comparison_json(rsd_job_ctx *c, const rsd_model_version *v, const int64_t *ids, int n,
+                              int n_samples, const compare_out *o) {
         cJSON *r = cJSON_CreateObject();
         cJSON_AddStringToObject(r, "model", v->name);
         cJSON_AddNumberToObject(r, "version", v->version);
         cJSON_AddItemToObject(r, "scenes", ids_json(ids, n, NULL, false));
         cJSON_AddStringToObject(r, "space", "depth");
+        cJSON_AddStringToObject(r, "gt", gt_name(c));
         cJSON_AddNumberToObject(r, "samples", n_samples);
         cJSON_AddItemToObject(r, "scores", rsd_scores_pool_scores_json(o->pool));
         cJSON_AddItemToObject(r, "per_scene", cJSON_Duplicate(o->per_scene, 1));
@@ -520,6 +533,7 @@ int rsd_model_fit_run(rsd_job_ctx *c) {
         cJSON_AddNumberToObject(fit, "pixels", (double)fr.best.n_pixels);
         cJSON_AddNumberToObject(fit, "pixel_frames", fr.best.n_pixel_frames);
         cJSON_AddNumberToObject(fit, "max_pixels_per_scene", (double)sub.max_pixels);
+        cJSON_AddStringToObject(fit, "gt", gt_name(c));
         cJSON_AddBoolToObject(fit, "converged", fr.converged);
         cJSON_AddBoolToObject(fit, "marginal_ci", fr.marginal);
         cJSON_AddNumberToObject(fit, "sweeps", fr.iterations);
@@ -533,7 +547,7 @@ int rsd_model_fit_run(rsd_job_ctx *c) {
         if (k == 0 && n_val > 0) {
                 rsd_model_version nv = v;
                 nv.version = new_version;
-                cJSON *cmp = comparison_json(&nv, val_ids, n_val, n_samples, &co);
+                cJSON *cmp = comparison_json(c, &nv, val_ids, n_val, n_samples, &co);
                 k = rsd_model_result_save(rsd_job_store(c), v.model_id, new_version, "comparison", rsd_job_id(c), cmp,
                                           co.maps, co.n_maps, NULL);
                 cJSON_Delete(cmp);
@@ -610,7 +624,7 @@ int rsd_model_compare_run(rsd_job_ctx *c) {
         int n_samples = (int)param_num(p, "samples", DEFAULT_SAMPLES);
         if ((k = compare_scenes(c, m, ids, n, n_samples, 0, 1, &co)) < 0)
                 goto out;
-        cJSON *cmp = comparison_json(&v, ids, n, n_samples, &co);
+        cJSON *cmp = comparison_json(c, &v, ids, n, n_samples, &co);
         int64_t rid = 0;
         k = rsd_model_result_save(rsd_job_store(c), v.model_id, v.version, "comparison", rsd_job_id(c), cmp, co.maps,
                                   co.n_maps, &rid);
@@ -683,13 +697,14 @@ static cJSON *curve_json(const rsd_diag_curve *cv) {
         return o;
 }
 
-static cJSON *diagnosis_json(const rsd_model_version *v, const rsd_diag_result *dr, const int64_t *ids, int n,
+static cJSON *diagnosis_json(rsd_job_ctx *c, const rsd_model_version *v, const rsd_diag_result *dr, const int64_t *ids, int n,
                              const bool *is_val) {
         cJSON *r = cJSON_CreateObject();
         char sig[512];
         cJSON_AddStringToObject(r, "model", v->name);
         cJSON_AddNumberToObject(r, "version", v->version);
         cJSON_AddStringToObject(r, "metric", "held-out joint NLL, nats per pixel-frame");
+        cJSON_AddStringToObject(r, "gt", gt_name(c));
         cJSON_AddItemToObject(r, "train_scenes", ids_json(ids, n, is_val, false));
         cJSON_AddItemToObject(r, "val_scenes", ids_json(ids, n, is_val, true));
         num_or_null(r, "base_nll", dr->base_val.per_frame);
@@ -850,7 +865,7 @@ int rsd_model_diagnose_run(rsd_job_ctx *c) {
                 k = rsd_job_fail(c, -ECANCELED, "cancelled");
                 goto out;
         }
-        cJSON *res = diagnosis_json(&v, &dr, ids, n, is_val);
+        cJSON *res = diagnosis_json(c, &v, &dr, ids, n, is_val);
         k = rsd_model_result_save(rsd_job_store(c), v.model_id, v.version, "diagnosis", rsd_job_id(c), res, NULL, 0,
                                   NULL);
         if (k < 0) {

@@ -355,9 +355,22 @@ static int submit_model_job(rsd_daemon *d, const cJSON *params, rsd_reply *r, co
         }
         if (k < 0)
                 return model_error(d, r, k, name, (int)version);
+        const char *gt;
+        if (rsd_rpc_param_str(r, params, "gt", 8, &gt) < 0) {
+                rsd_model_version_done(&v);
+                return r->error_code;
+        }
+        if (gt && strcmp(gt, "proxy") && strcmp(gt, "truth")) {
+                rsd_model_version_done(&v);
+                return rsd_reply_error(r, RSD_RPC_INVALID_PARAMS, "parameter \"gt\" must be proxy or truth");
+        }
         cJSON *p = cJSON_CreateObject();
         cJSON_AddStringToObject(p, "model", name);
         cJSON_AddNumberToObject(p, "version", v.version);
+        /* compare and diagnose measure against what the version was fitted against */
+        const cJSON *fgt = cJSON_GetObjectItemCaseSensitive(v.fit, "gt");
+        if (gt || cJSON_IsString(fgt))
+                cJSON_AddStringToObject(p, "gt", gt ? gt : fgt->valuestring);
         rsd_model_version_done(&v);
         if (label)
                 cJSON_AddStringToObject(p, "label", label);

@@ -16,6 +16,8 @@ static double logistic(double x) {
         return e / (1.0 + e);
 }
 
+#define RSD_MIN_D(a, b) ((a) < (b) ? (a) : (b))
+
 static double clamp01(double x) {
         return x < 0 ? 0 : x > 1 ? 1 : x;
 }
@@ -25,10 +27,13 @@ static double intensity(const rsd_pixel_features *f) {
         return isnan(f->ir) ? f->luma : f->ir;
 }
 
-/* Kinect-style angle term θ²/(π/2 − θ)², with θ kept off π/2 so the term stays finite. */
+/* Kinect-style angle term θ²/(π/2 − θ)², with θ capped at 80°: the form is fitted up to about
+ * there, beyond it a return is grazing (grazing_dropout), and an angle estimated from a
+ * smoothed proxy GT near an edge must not turn into an unbounded σ (the term is 64 at 80°,
+ * 2.5·10⁶ at 89.94°). */
 static double angle_term(double th) {
         th = fabs(th);
-        const double lim = M_PI / 2 - 1e-3;
+        const double lim = 80.0 * M_PI / 180;
         if (th > lim)
                 th = lim;
         double r = th / (M_PI / 2 - th);
@@ -61,7 +66,9 @@ void rsd_pred_add_bias_d(rsd_pixel_pred *p, double b_d) {
 
 /* Moments of fB/D for D = D0 + N(0, s²), to second order in s/D0. */
 static void comp_moments(double fB, double D0, double s2, double *m1, double *m2) {
-        double z = fB / D0, r = s2 / (D0 * D0);
+        /* the series in s/D0 is meaningless once the noise reaches the disparity itself:
+         * keep its terms at the size they have there */
+        double z = fB / D0, r = RSD_MIN_D(s2 / (D0 * D0), 0.25);
         *m1 = z * (1 + r);
         *m2 = z * z * (1 + 3 * r);
 }

@@ -28,6 +28,12 @@ HIDDEN = {
     "edge_flying_pixels": {"edge_flying_pixels.s0": 3.0},
 }
 
+# Effects whose signature a median proxy GT absorbs for the most part, so their loop measures
+# against the simulator's clean depth (model.fit "gt": "truth"): edge fattening moves the
+# median's edge itself (effects.md §5.1), and what remains, flicker at the moved edge, looks
+# like the extra variance that incidence_angle gives the GT's smoothed edge ramps.
+NEEDS_TRUE_GT = {"edge_flying_pixels"}
+
 
 def params_arg(params):
     return ",".join("%s=%g" % kv for kv in sorted(params.items()))
@@ -68,26 +74,27 @@ def sim_args(hidden=None, params=None):
     return args
 
 
-def loop(tc, c, scenes, hidden=None, params=None, name="m", max_pixels=8000, samples=8):
+def loop(tc, c, scenes, hidden=None, params=None, name="m", max_pixels=8000, samples=8, gt=None):
     """Fits the default model on scenes, diagnoses, adds the verdict (if any), refits, and
     scores the true model on the same held-out scenes. Returns a dict."""
+    gt = gt or ("truth" if hidden in NEEDS_TRUE_GT else "proxy")
     c.call("model.create", {"name": name})
     fit1 = run_job(tc, c, "model.fit", {"name": name, "scenes": scenes, "max_pixels": max_pixels,
-                                        "samples": samples})
+                                        "samples": samples, "gt": gt})
     val = fit1["fit"]["val_scenes"]
     diag = run_job(tc, c, "model.diagnose", {"name": name, "max_pixels": max_pixels})
     ranked = [x["effect"] for x in diag["candidates"]]
-    out = {"verdict": diag["verdict"], "ranked": ranked, "diagnosis": diag, "val": val,
+    out = {"gt": gt, "verdict": diag["verdict"], "ranked": ranked, "diagnosis": diag, "val": val,
            "before": fit1["scores"]["score"], "rank": ranked.index(hidden) + 1 if hidden in ranked else None}
     if diag["verdict"]:
         c.call("model.add_effect", {"name": name, "effect": diag["verdict"]})
         fit2 = run_job(tc, c, "model.fit", {"name": name, "scenes": scenes, "val_scenes": val,
-                                            "max_pixels": max_pixels, "samples": samples})
+                                            "max_pixels": max_pixels, "samples": samples, "gt": gt})
         out["after"] = fit2["scores"]["score"]
         out["fit_after"] = fit2
     truth = name + "-truth"
     c.call("model.create", {"name": truth, "effects": DEFAULT_EFFECTS + ([hidden] if hidden else []),
                             "params": params or {}})
-    cmp = run_job(tc, c, "model.compare", {"name": truth, "scenes": val, "samples": samples})
+    cmp = run_job(tc, c, "model.compare", {"name": truth, "scenes": val, "samples": samples, "gt": gt})
     out["true"] = cmp["scores"]["score"]
     return out

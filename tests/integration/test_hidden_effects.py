@@ -35,7 +35,7 @@ class HiddenEffect(rsdtest.RsdTestCase):
         diag = out["diagnosis"]
         table = [(x["effect"], round(x.get("gain") or 0, 5), round(x.get("gain_lo") or 0, 5), x["significant"])
                  for x in diag["candidates"]]
-        row = {"effect": EFFECT, "rank": out["rank"], "verdict": out["verdict"], "before": out["before"],
+        row = {"effect": EFFECT, "gt": out["gt"], "rank": out["rank"], "verdict": out["verdict"], "before": out["before"],
                "after": out.get("after"), "true": out["true"], "candidates": table}
         print("HIDDEN-EFFECT-ROW " + json.dumps(row), flush=True)
         if hidden is None:

@@ -63,6 +63,7 @@ class NoiseModel(rsdtest.RsdTestCase):
         self.assertCallFails(c, "model.fit", {"name": "m", "scenes": []}, INVALID_PARAMS, "scenes")
         self.assertCallFails(c, "model.fit", {"name": "m", "bogus": 1}, INVALID_PARAMS, "bogus")
         self.assertCallFails(c, "model.diagnose", {"name": "m"}, INVALID_STATE)
+        self.assertCallFails(c, "model.fit", {"name": "m", "gt": "median"}, INVALID_PARAMS, "gt")
         self.assertCallFails(c, "model.add_effect", {"name": "m", "effect": "axial_noise"}, INVALID_STATE)
         self.assertCallFails(c, "model.add_effect", {"name": "m", "effect": "nope"}, INVALID_PARAMS)
         self.assertCallFails(c, "model.remove_effect", {"name": "m", "effect": "range_limit"}, INVALID_STATE)
