@@ -250,12 +250,14 @@ static int pixel_excess(sat_tab *t, const rsd_fit_scene *sc, const rsd_fit_pixel
         int nv = x->n - x->k;
         double out = e->drop - s[x->k] - bern_expect(s, x->n, clamp_p(e->p));
         /* a prediction without a valid component has no Gaussian term to compare */
-        if (nv > 0 && isfinite(e->s2)) {
+        /* the temporal term (fit.h): k = n_v − 1 deviations; saturated variance M2/k, and
+         * under the model M2/v ~ χ²_k, so E[excess] = ½k(ln(k/2) − ψ(k/2)) */
+        if (nv >= 2 && isfinite(e->s2)) {
                 double qv = sc->cam.depth_scale * sc->cam.depth_scale / 12.0;
-                double vs = fmax(x->m2 / nv, qv);
-                double sat = 0.5 * nv * log(2 * M_PI * vs) + x->m2 / (2 * vs);
-                double expect = nv >= 2 ? 0.5 * nv * (log(nv / 2.0) - digamma((nv - 1) / 2.0))
-                                        : 0.5 * log(e->s2 / qv) + 0.5;
+                double k = nv - 1;
+                double vs = fmax(x->m2 / k, qv);
+                double sat = 0.5 * k * log(2 * M_PI * vs) + x->m2 / (2 * vs);
+                double expect = 0.5 * k * (log(k / 2.0) - digamma(k / 2.0));
                 out += e->depth - sat - expect;
         }
         *ret = out;

@@ -31,13 +31,13 @@
  * were true (the saturated model always wins by about ½ nat per parameter it fits, so the raw
  * excess of a perfect model is about 1.5 nats per pixel and depends on its dropout rate):
  *   saturated dropout: p̂ = k/n;
- *   saturated depth (n_v >= 1): the pixel's own mean r̄ and variance max(M2/n_v, u²/12) (the
- *     floor is the Z16 rounding variance the likelihood adds to every prediction, so the
- *     saturated model never loses to a prediction);
+ *   saturated depth (n_v >= 2): the variance max(M2/(n_v − 1), u²/12) for the temporal term
+ *     of fit.h (the floor is the Z16 rounding variance the likelihood adds to every
+ *     prediction, so the saturated model never loses to a prediction);
  *   expected dropout excess: exact under Binomial(n, p) (p clamped as in the likelihood);
- *   expected depth excess: ½n_v(ln(n_v/2) − ψ((n_v−1)/2)) for n_v >= 2 (≈ 1; exact for
- *     continuous Gaussian data, approximate where σ ≲ u because of Z16 rounding), and
- *     ½ln(v/(u²/12)) + ½ for n_v = 1.
+ *   expected depth excess: with k = n_v − 1 and M2/v ~ χ²_k under the model,
+ *     ½k(ln(k/2) − ψ(k/2)) (≈ ½; exact for continuous Gaussian data, approximate where
+ *     σ ≲ u because of Z16 rounding); pixels with n_v < 2 have no depth term.
  * excess = NLL(model) − NLL(saturated) − expected. Summed over a set of pixels it is ≈ 0 for a
  * model that describes them, and positive where the model is wrong; single pixels are noisy.
  *

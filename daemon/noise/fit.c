@@ -209,12 +209,11 @@ static inline double bernoulli_nll(double p, const rsd_fit_pixel *x) {
 
 static inline double gauss_nll(const rsd_pixel_pred *pr, const rsd_fit_pixel *x, double quant_var) {
         int nv = x->n - x->k;
-        if (nv <= 0 || !isfinite(pr->mean_z) || !isfinite(pr->std_z))
+        if (nv <= 1 || !isfinite(pr->mean_z) || !isfinite(pr->std_z))
                 return 0;
-        double mu = pr->mean_z - x->f.z;
+        /* temporal channel only: the n_v − 1 deviations from the pixel's own mean (fit.h) */
         double var = pr->std_z * pr->std_z + quant_var + 1e-18;
-        double dm = x->mean_r - mu;
-        return 0.5 * nv * log(2 * M_PI * var) + (x->m2 + nv * dm * dm) / (2 * var);
+        return 0.5 * (nv - 1) * log(2 * M_PI * var) + x->m2 / (2 * var);
 }
 
 void rsd_fit_pixel_nll(const rsd_pixel_pred *pr, const rsd_fit_pixel *x, double depth_scale,
@@ -613,7 +612,8 @@ static size_t jac_scratch_size(const engine *e, int nq) {
 /* Per pixel: forward differences of (p, μ, v) along each listed parameter, from the effects'
  * separate contributions (only the perturbed effect is re-run); accumulates the gradient of
  * the NLL and the expected (Fisher) information of the Bernoulli and Gaussian terms:
- *   g = Σ Jᵀ ∂ℓ/∂(p, μ, v),  F = Σ Jᵀ diag(n/(p(1−p)), n_v/v, n_v/(2v²)) J.
+ *   g = Σ Jᵀ ∂ℓ/∂(p, μ, v),  F = Σ Jᵀ diag(n/(p(1−p)), 0, (n_v − 1)/(2v²)) J
+ * (the temporal depth term does not depend on μ).
  * A pixel where the step crosses a threshold contributes nothing along that parameter and is
  * counted in jumps. */
 static void job_jac(void *arg, int b) {
@@ -645,12 +645,10 @@ static void job_jac(void *arg, int b) {
                 int nv = x->n - x->k;
                 double dlp = -x->k / l0.p + nv / (1 - l0.p), Ip = x->n / (l0.p * (1 - l0.p));
                 double dlm = 0, dlv = 0, Im = 0, Iv = 0;
-                if (l0.ok) {
-                        double dm = x->mean_r - l0.mu;
-                        dlm = -nv * dm / l0.v;
-                        dlv = nv / (2 * l0.v) - (x->m2 + nv * dm * dm) / (2 * l0.v * l0.v);
-                        Im = nv / l0.v;
-                        Iv = nv / (2 * l0.v * l0.v);
+                if (l0.ok && nv >= 2) {
+                        /* the temporal term has no μ: only the variance is informed */
+                        dlv = (nv - 1) / (2 * l0.v) - x->m2 / (2 * l0.v * l0.v);
+                        Iv = (nv - 1) / (2 * l0.v * l0.v);
                 }
                 /* the perturbed effect's own contribution first: unchanged → no derivative;
                  * only its keep changed → only p moves, from the others' keep (no finish) */

@@ -9,10 +9,17 @@
  *
  * LIKELIHOOD (negative log, summed over pixels; reported per pixel-frame, i.e. / Σ n):
  *   - dropout: Bernoulli, −[k ln p + (n − k) ln(1 − p)], p clamped to [1e-6, 1 − 1e-6];
- *   - valid depth: Gaussian with mean μ = mean_z − z (the predicted bias, 2nd-order 1/d term
- *     included) and variance v = std_z² + u²/12 (u = depth_scale: Sheppard's correction for
- *     the Z16 rounding of the measurements), from the sufficient statistics:
- *       ½ n_v ln(2π v) + (M2 + n_v (r̄ − μ)²) / (2v).
+ *   - valid depth, TEMPORAL CHANNEL ONLY: the n_v − 1 deviations of the valid samples from
+ *     the pixel's own mean are Gaussian with variance v = std_z² + u²/12 (u = depth_scale:
+ *     Sheppard's correction for the Z16 rounding of the measurements):
+ *       ½ (n_v − 1) ln(2π v) + M2 / (2v)       (pixels with n_v >= 2).
+ *     The static channel, the pixel mean against the GT (r̄ − μ), is not scored: a median
+ *     proxy GT absorbs static errors, and where it is filled or smoothed (holes, edge ramps)
+ *     the offset is the GT's error, not the camera's noise; scoring it let a few such pixels
+ *     inflate σ everywhere and made effects that add variance at steep GT normals explain
+ *     dropout regions (effects.md §5.1: report temporal and static channels apart). So the
+ *     bias effects (subpixel_ripple, calibration_warp) are not identified by a fit; compare.h
+ *     still scores the full distribution, static offsets included.
  *     APPROXIMATION: edge_flying_pixels' mixture enters only through its mean and variance
  *     (mean_z, std_z of rsd_pixel_pred), not as a mixture density.
  *   - a pixel whose prediction has no valid component (p = 1, bias pushing the match out)
