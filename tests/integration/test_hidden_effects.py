@@ -21,6 +21,11 @@ import rsdtest
 SCENES = 4
 FRAMES = 30
 EFFECT = None
+# Under ASan+UBSan (build-asan/) every effect runs the same C code with other parameters; the
+# sweep of all effects runs in build/, and the sanitized build runs one effect per code path:
+# a proxy-GT loop, the truth-GT loop and the control. (It is 3x slower there; the whole sweep
+# would add ~5 minutes to the suite.)
+SANITIZED_SUBSET = {"low_albedo_dropout", "edge_flying_pixels", "none"}
 
 
 class HiddenEffect(rsdtest.RsdTestCase):
@@ -57,4 +62,8 @@ if __name__ == "__main__":
               file=sys.stderr)
         sys.exit(2)
     EFFECT = sys.argv.pop(1)
+    if os.environ.get("RSD_SANITIZED") == "1" and EFFECT not in SANITIZED_SUBSET:
+        print("SKIP: %s runs in the unsanitized build; under the sanitizers only %s"
+              % (EFFECT, ", ".join(sorted(SANITIZED_SUBSET))), file=sys.stderr)
+        sys.exit(rsdtest.SKIP_EXIT)
     rsdtest.main()

@@ -142,6 +142,23 @@ class NoiseModel(rsdtest.RsdTestCase):
         self.assertCallFails(c, "model.delete", {"name": "m"}, NOT_FOUND)
         self.assertEqual(c.call("model.list")["models"], [])
 
+    def test_sim_effects_bad_input(self):
+        """rsdd refuses a bad --sim-effects at start-up with a sentence, not a failed recording."""
+        import subprocess
+        cases = [(["--sim-effects", "default,no_such_effect"], "unknown effect"),
+                 (["--sim-effects", "axial_noise,axial_noise"], "listed twice"),
+                 (["--sim-effects", "default", "--sim-effect-params", "axial_noise.s=9"], "bounds"),
+                 (["--sim-effects", "default", "--sim-effect-params", "nope.x=1"], "parameter"),
+                 (["--sim-effect-params", "axial_noise.s=0.1"], "needs --sim-effects")]
+        for args, msg in cases:
+            p = subprocess.run([rsdtest.RSDD, "--camera", "sim"] + args, capture_output=True, text=True,
+                               timeout=rsdtest.T_START)
+            self.assertNotEqual(p.returncode, 0, args)
+            self.assertIn(msg, p.stderr, args)
+        p = subprocess.run([rsdtest.RSDD, "--list-effects"], capture_output=True, text=True, timeout=rsdtest.T_START)
+        self.assertEqual(p.returncode, 0)
+        self.assertIn("low_albedo_dropout.i50", p.stdout)
+
     def test_rsdctl_model(self):
         d = self.daemon()
         ids = noiseloop.record_scenes(self, d, 2, 15)
