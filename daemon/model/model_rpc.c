@@ -367,10 +367,16 @@ static int submit_model_job(rsd_daemon *d, const cJSON *params, rsd_reply *r, co
         cJSON *p = cJSON_CreateObject();
         cJSON_AddStringToObject(p, "model", name);
         cJSON_AddNumberToObject(p, "version", v.version);
-        /* compare and diagnose measure against what the version was fitted against */
+        /* compare and diagnose measure against what the version was fitted against; an
+         * unfitted version (after add-effect) against what the newest fit used, whose
+         * held-out scenes it is compared on too */
+        rsd_model_version fv = {0};
         const cJSON *fgt = cJSON_GetObjectItemCaseSensitive(v.fit, "gt");
+        if (!gt && !fgt && !v.fit && rsd_model_fitted_load(d->store, name, &fv) == 0)
+                fgt = cJSON_GetObjectItemCaseSensitive(fv.fit, "gt");
         if (gt || cJSON_IsString(fgt))
                 cJSON_AddStringToObject(p, "gt", gt ? gt : fgt->valuestring);
+        rsd_model_version_done(&fv);
         rsd_model_version_done(&v);
         if (label)
                 cJSON_AddStringToObject(p, "label", label);

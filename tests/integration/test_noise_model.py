@@ -125,7 +125,17 @@ class NoiseModel(rsdtest.RsdTestCase):
         self.assertEqual(cmpj["scenes"], [ids[2]])
         self.assertAlmostEqual(cmpj["scores"]["score"], sc["score"], places=9)   # seeded: reproducible
 
+        # a fit against the simulator's truth; compare and diagnose follow it, also for the
+        # unfitted version add-effect makes from it
+        ft = noiseloop.run_job(self, c, "model.fit", {"name": "m", "version": 2, "scenes": ids, "val_scenes": [ids[2]],
+                                                       "max_pixels": 2000, "samples": 4, "gt": "truth"})
+        self.assertEqual(ft["fit"]["gt"], "truth")
+        ct = noiseloop.run_job(self, c, "model.compare", {"name": "m", "version": ft["version"], "samples": 4})
+        self.assertEqual(ct["gt"], "truth")
+
         v = c.call("model.add_effect", {"name": "m", "effect": "low_albedo_dropout"})
+        cu = noiseloop.run_job(self, c, "model.compare", {"name": "m", "samples": 4})
+        self.assertEqual((cu["version"], cu["gt"], cu["scenes"]), (v["version"], "truth", [ids[2]]))
         self.assertEqual((v["change"], v["fitted"]), ("add-effect low_albedo_dropout", False))
         old = {p["name"]: p["value"] for p in c.call("model.get", {"name": "m", "version": v["parent"]})["params"]}
         new = {p["name"]: p["value"] for p in v["params"]}
@@ -137,7 +147,7 @@ class NoiseModel(rsdtest.RsdTestCase):
         self.assertEqual(h["versions"][1]["scores"]["score"], sc["score"])
         lst = c.call("model.list")["models"]
         self.assertEqual([(x["name"], x["version"], x["fitted_version"]) for x in lst],
-                         [("m", v["version"], 4)])
+                         [("m", v["version"], ft["version"])])
         self.assertTrue(c.call("model.delete", {"name": "m"})["deleted"])
         self.assertCallFails(c, "model.delete", {"name": "m"}, NOT_FOUND)
         self.assertEqual(c.call("model.list")["models"], [])
