@@ -464,12 +464,12 @@ static cJSON *job_params(const char *verb, const char *name, bool scenes, int *r
 static void show_fit(const cJSON *res) {
         const cJSON *fit = cJSON_GetObjectItemCaseSensitive(res, "fit");
         char tr[256], va[256];
-        double nll0, nll1, secs;
+        double nll0, nll1, secs, pf = 0;
         printf("Model %s version %" PRId64 " (fitted from version %" PRId64 ")\n", json_str(res, "model"),
                json_int(res, "version", 0), json_int(res, "from_version", 0));
         kv_print(stdout, 12, "trained on", "scenes %s (%" PRId64 " pixels, %.3g pixel-frames)",
                  ids_line(cJSON_GetObjectItemCaseSensitive(fit, "train_scenes"), tr, sizeof(tr)),
-                 json_int(fit, "pixels", 0), json_num(fit, "pixel_frames", &secs) ? secs : 0.0);
+                 json_int(fit, "pixels", 0), json_num(fit, "pixel_frames", &pf) ? pf : 0.0);
         kv_print(stdout, 12, "held out", "scenes %s", ids_line(cJSON_GetObjectItemCaseSensitive(fit, "val_scenes"), va,
                                                                 sizeof(va)));
         if (json_num(fit, "nll_start", &nll0) && json_num(fit, "nll_best", &nll1))
@@ -526,20 +526,21 @@ static void print_worst_bins(const cJSON *tables, int max) {
                 /* position-only features repeat what the physical ones say */
                 if (f && (!strcmp(f, "column") || !strcmp(f, "row") || !strcmp(f, "gt_class")))
                         continue;
-                cJSON_ArrayForEach(b, cJSON_GetObjectItemCaseSensitive(t, "bins")) {
-                        double s, fr, tot = 0;
-                        const cJSON *x;
-                        cJSON_ArrayForEach(x, cJSON_GetObjectItemCaseSensitive(t, "bins")) {
-                                double y;
-                                if (json_num(x, "frames", &y))
-                                        tot += y;
-                        }
-                        if (!json_num(b, "share", &s) || !json_num(b, "frames", &fr) || !(tot > 0))
+                const cJSON *bins = cJSON_GetObjectItemCaseSensitive(t, "bins");
+                double tot = 0, y;
+                cJSON_ArrayForEach(b, bins)
+                        if (json_num(b, "frames", &y))
+                                tot += y;
+                if (!(tot > 0))
+                        continue;
+                cJSON_ArrayForEach(b, bins) {
+                        double s, fr;
+                        if (!json_num(b, "share", &s) || !json_num(b, "frames", &fr))
                                 continue;
                         double excess = s - fr / tot;      /* loss share beyond the bin's share of frames */
+                        if (n == max && excess <= w[max - 1].share)
+                                continue;                  /* not among the max worst so far */
                         int i = n < max ? n++ : max - 1;
-                        if (i == max - 1 && n == max && excess <= w[i].share)
-                                continue;
                         w[i] = (worst){t, b, excess};
                         for (; i > 0 && w[i].share > w[i - 1].share; i--) {
                                 worst tmp = w[i];
