@@ -173,8 +173,11 @@ static void show_version(const cJSON *v) {
         kv_print(stdout, 12, "model", "%s", json_str(v, "name"));
         kv_print(stdout, 12, "version", "%" PRId64 " (%s)", json_int(v, "version", 0), json_str(v, "change"));
         kv_print(stdout, 12, "camera", "%s", json_str(v, "camera"));
-        kv_print(stdout, 12, "effects", "%s", effects_line(cJSON_GetObjectItemCaseSensitive(v, "effects"), eff,
-                                                           sizeof(eff)));
+        bool vae = strcmp(json_str(v, "kind") ? json_str(v, "kind") : "", "vae") == 0;
+        kv_print(stdout, 12, "kind", "%s", vae ? "vae (a learned generator)" : "physical (named effects)");
+        if (!vae)
+                kv_print(stdout, 12, "effects", "%s", effects_line(cJSON_GetObjectItemCaseSensitive(v, "effects"),
+                                                                   eff, sizeof(eff)));
         kv_print(stdout, 12, "fitted", "%s", cJSON_IsTrue(cJSON_GetObjectItemCaseSensitive(v, "fitted")) ? "yes" : "no");
         const cJSON *fit = cJSON_GetObjectItemCaseSensitive(v, "fit");
         if (cJSON_IsObject(fit)) {
@@ -186,9 +189,17 @@ static void show_version(const cJSON *v) {
                                                                                "val_scenes"), va, sizeof(va)));
                 if (json_num(fit, "nll_best", &nll))
                         kv_print(stdout, 12, "train NLL", "%.5g nats per pixel-frame", nll);
+                if (vae && json_num(fit, "best_val_loss", &nll))
+                        kv_print(stdout, 12, "val loss", "%.6g at epoch %" PRId64 " of %" PRId64, nll,
+                                 json_int(fit, "best_epoch", 0), json_int(fit, "epochs", 0));
+                if (vae)
+                        kv_print(stdout, 12, "parameters", "%" PRId64 " (network size %" PRId64 ")",
+                                 json_int(fit, "parameters", 0),
+                                 json_int(cJSON_GetObjectItemCaseSensitive(fit, "config"), "size", 0));
         }
         printf("\n");
-        print_params(cJSON_GetObjectItemCaseSensitive(v, "params"));
+        if (!vae)
+                print_params(cJSON_GetObjectItemCaseSensitive(v, "params"));
         const cJSON *scores = cJSON_GetObjectItemCaseSensitive(v, "scores");
         if (cJSON_IsObject(scores)) {
                 printf("\nHeld-out scores:\n");
@@ -272,12 +283,13 @@ int verb_model_create(_unused_ int argc, char **argv) {
 }
 
 static void show_list(const cJSON *res) {
-        table *t = table_new("NAME", "CAMERA", "VERSION", "FITTED", "SCORE_MM", "EFFECTS", NULL);
+        table *t = table_new("NAME", "KIND", "CAMERA", "VERSION", "FITTED", "SCORE_MM", "EFFECTS", NULL);
         const cJSON *e;
         cJSON_ArrayForEach(e, cJSON_GetObjectItemCaseSensitive(res, "models")) {
                 char eff[512];
                 double s;
                 table_add_string(t, json_str(e, "name"));
+                table_add_string(t, json_str(e, "kind"));
                 table_add_string(t, json_str(e, "camera"));
                 table_add_int(t, json_int(e, "version", 0));
                 table_add_json(t, TABLE_INT, cJSON_GetObjectItemCaseSensitive(e, "fitted_version"));
@@ -287,7 +299,7 @@ static void show_list(const cJSON *res) {
                         table_add_empty(t);
                 table_add_string(t, effects_line(cJSON_GetObjectItemCaseSensitive(e, "effects"), eff, sizeof(eff)));
         }
-        table_set_precision(t, 4, 3);
+        table_set_precision(t, 5, 3);
         table_print(t, stdout, arg_legend);
         if (arg_legend)
                 printf("\n%zu model%s. FITTED: the newest fitted version; SCORE_MM: its held-out CRPS.\n",
@@ -499,6 +511,86 @@ int verb_model_fit(_unused_ int argc, char **argv) {
                 cJSON_AddItemToObject(p, "val_scenes", a);
         }
         return run_model_job("model fit", "model.fit", "Fitting", argv[0], p, show_fit);
+}
+
+/* ---- train start ---- */
+
+static void show_train(const cJSON *res) {
+        const cJSON *fit = cJSON_GetObjectItemCaseSensitive(res, "fit");
+        char tr[256], va[256];
+        double v = 0, secs = 0;
+        printf("Model %s (kind vae, %s) version %" PRId64 "\n", json_str(res, "model"), json_str(res, "camera"),
+               json_int(res, "version", 0));
+        kv_print(stdout, 12, "trained on", "scenes %s (%" PRId64 " frames)",
+                 ids_line(cJSON_GetObjectItemCaseSensitive(fit, "train_scenes"), tr, sizeof(tr)),
+                 json_int(fit, "train_frames", 0));
+        kv_print(stdout, 12, "held out", "scenes %s (%" PRId64 " frames)",
+                 ids_line(cJSON_GetObjectItemCaseSensitive(fit, "val_scenes"), va, sizeof(va)),
+                 json_int(fit, "val_frames", 0));
+        const char *stopped = json_str(fit, "stopped");
+        kv_print(stdout, 12, "epochs", "%" PRId64 " (%s), best %" PRId64, json_int(fit, "epochs", 0),
+                 stopped && strcmp(stopped, "early_stop") == 0 ? "stopped early" : "the maximum",
+                 json_int(fit, "best_epoch", 0));
+        if (json_num(fit, "best_val_loss", &v))
+                kv_print(stdout, 12, "val loss", "%.6g (lambda*MSE(residual) + MSE(dropout) + beta*KL/2S^2)", v);
+        if (json_int(fit, "resumed_from_epoch", -1) >= 0)
+                kv_print(stdout, 12, "resumed", "from the checkpoint of epoch %" PRId64,
+                         json_int(fit, "resumed_from_epoch", 0));
+        kv_print(stdout, 12, "parameters", "%" PRId64, json_int(fit, "parameters", 0));
+        if (json_num(fit, "seconds", &secs))
+                kv_print(stdout, 12, "took", "%.1f s", secs);
+        printf("\nHeld-out scores:\n");
+        print_scores(cJSON_GetObjectItemCaseSensitive(res, "scores"));
+}
+
+int verb_train_start(_unused_ int argc, _unused_ char **argv) {
+        int r = EXIT_OK;
+        if (!arg_kind)
+                return usage_error("train start", "--kind is required (vae)");
+        if (strcmp(arg_kind, "vae") != 0)
+                return usage_error("train start", "invalid --kind '%s' (expected vae; physical models are fitted: "
+                                   "model fit)", arg_kind);
+        if (arg_scenes && arg_label)
+                return usage_error("train start", "give --scenes or --label, not both");
+        cJSON *p = cJSON_CreateObject();
+        if (!p)
+                return oom();
+        cJSON_AddStringToObject(p, "kind", arg_kind);
+        if (arg_name)
+                cJSON_AddStringToObject(p, "name", arg_name);
+        if (arg_label)
+                cJSON_AddStringToObject(p, "label", arg_label);
+        if (arg_gt)
+                cJSON_AddStringToObject(p, "gt", arg_gt);
+        const struct { const char *key; int64_t v; } nums[] = {
+                {"size", arg_size}, {"epochs", arg_epochs}, {"patience", arg_patience}, {"batch", arg_batch},
+                {"seed", arg_seed}, {"threads", arg_threads}, {"samples", arg_samples},
+        };
+        for (size_t i = 0; i < RSD_ARRAY_SIZE(nums); i++)
+                if (nums[i].v >= 0)
+                        cJSON_AddNumberToObject(p, nums[i].key, (double)nums[i].v);
+        const char *lists[][2] = {{"scenes", arg_scenes}, {"val_scenes", arg_val_scenes}};
+        for (size_t i = 0; i < RSD_ARRAY_SIZE(lists); i++) {
+                if (!lists[i][1])
+                        continue;
+                cJSON *a = parse_id_list("train start", i ? "--val-scenes" : "--scenes", lists[i][1], &r);
+                if (!a) {
+                        cJSON_Delete(p);
+                        return r;
+                }
+                cJSON_AddItemToObject(p, lists[i][0], a);
+        }
+        if (arg_config) {
+                cJSON *cfg = cJSON_Parse(arg_config);
+                if (!cJSON_IsObject(cfg)) {
+                        cJSON_Delete(cfg);
+                        cJSON_Delete(p);
+                        return usage_error("train start", "invalid --config (expected a JSON object, e.g. "
+                                           "'{\"z_dim\":32}')");
+                }
+                cJSON_AddItemToObject(p, "config", cfg);
+        }
+        return run_model_job("train", "train.start", "Training", arg_name ? arg_name : "(vae-JOB)", p, show_train);
 }
 
 /* A bin's range for people; open end bins have no lower or upper edge. */

@@ -48,6 +48,8 @@ const char *arg_job_state = NULL;
 const char *arg_camera = NULL, *arg_effects = NULL, *arg_candidates = NULL, *arg_params = NULL, *arg_gt = NULL;
 const char *arg_scenes = NULL, *arg_val_scenes = NULL;
 int64_t arg_samples = -1, arg_max_pixels = -1;
+int64_t arg_size = -1, arg_epochs = -1, arg_patience = -1, arg_batch = -1, arg_seed = -1, arg_threads = -1;
+const char *arg_kind = NULL, *arg_name = NULL, *arg_config = NULL;
 
 static const char *arg_socket = NULL;
 static bool arg_help = false, arg_version = false, arg_list_commands = false, arg_list_options = false;
@@ -329,6 +331,15 @@ enum {
         ARG_MAX_PIXELS,
         ARG_PARAMS,
         ARG_GT,
+        ARG_KIND,
+        ARG_SIZE,
+        ARG_EPOCHS,
+        ARG_PATIENCE,
+        ARG_NAME,
+        ARG_BATCH,
+        ARG_SEED,
+        ARG_CONFIG,
+        ARG_THREADS,
 };
 
 typedef struct option_def {
@@ -449,6 +460,29 @@ static const option_def model_fit_options[] = {
 static const option_def model_compare_options[] = {
         { "scenes", 0, required_argument, ARG_SCENES, "ID,...", "Score on these scenes (default: the version's\nheld-out scenes)" },
         { "label", 0, required_argument, ARG_LABEL, "LABEL", "Score on the processed scenes with this label" },
+        MODEL_JOB_OPTIONS,
+};
+
+static const option_def train_start_options[] = {
+        { "kind", 0, required_argument, ARG_KIND, "KIND", "What to train: vae (the one kind; required)" },
+        { "scenes", 0, required_argument, ARG_SCENES, "ID,...", "Train and validate on these scenes (default:\nevery processed scene)" },
+        { "label", 0, required_argument, ARG_LABEL, "LABEL", "Use the processed scenes with this label" },
+        { "val-scenes", 0, required_argument, ARG_VAL_SCENES, "ID,...",
+          "Hold out these scenes for validation (default:\n20% of the scenes, chosen by a hash of their\nids)" },
+        { "name", 0, required_argument, ARG_NAME, "NAME", "The model's name (default vae-JOB)" },
+        { "size", 0, required_argument, ARG_SIZE, "S",
+          "Network input S x S, a multiple of 32 (default\n256, the thesis's; 64 trains ~16x faster)" },
+        { "epochs", 0, required_argument, ARG_EPOCHS, "N", "At most N epochs (passes over every training\nframe; default 200)" },
+        { "patience", 0, required_argument, ARG_PATIENCE, "N",
+          "Stop after N epochs without a better validation\nloss (default 50, the thesis's)" },
+        { "batch", 0, required_argument, ARG_BATCH, "N", "Frames per step (default 20, the thesis's)" },
+        { "seed", 0, required_argument, ARG_SEED, "N", "Seed of the weights, order and noise (default 1)" },
+        { "threads", 0, required_argument, ARG_THREADS, "N", "Threads (default 0: every core)" },
+        { "config", 0, required_argument, ARG_CONFIG, "JSON",
+          "Network settings over the defaults, e.g.\n'{\"enc\":[16,32,64,128,128],\"z_dim\":32,\"beta\":0.5}'\n"
+          "(keys: kernel z_dim enc up head lambda beta\nlr beta1 beta2 adam_eps bn_momentum bn_eps leak)" },
+        { "gt", 0, required_argument, ARG_GT, "proxy|truth",
+          "Residuals against the proxy ground truth (the\ndefault) or the simulator's clean depth" },
         MODEL_JOB_OPTIONS,
 };
 
@@ -760,6 +794,21 @@ static const verb verbs[] = {
                         "Writes one HTML page (no external files): the history chart, the diagnosis with its\n"
                         "evidence plots, fitted parameters, calibration, stratified tables and error maps\n"
                         "of the newest comparison.\n",
+        },
+        {
+                .name = "train start", .run = verb_train_start, .min_args = 0, .max_args = 0, .args = "",
+                .summary = "Train a learned noise generator (a VAE) as a background job",
+                .description =
+                        "Trains the thesis's conditional VAE (encoder of the residual and dropout, decoder\n"
+                        "conditioned on the scene's RGB-D proxy ground truth) on processed scenes, one\n"
+                        "camera at a time. An epoch is one pass over every kept frame of the training\n"
+                        "scenes; after each the held-out loss is measured and a checkpoint written, so the\n"
+                        "job resumes where it was after a restart or a crash. Stops after --patience\n"
+                        "epochs without improvement or after --epochs. The best weights become model\n"
+                        "NAME of kind vae, scored on the held-out scenes like a physical model ('model\n"
+                        "compare NAME' scores it again, on any scenes). Training waits while a recording\n"
+                        "runs. Follow it with 'job wait', stop it with 'job cancel'.\n",
+                OPTIONS(train_start_options),
         },
         {
                 .name = "job list", .run = verb_job_list, .min_args = 0, .max_args = 0,
@@ -1229,6 +1278,39 @@ static int handle_option(int c, const char *vn) {
                 return 0;
         case ARG_PARAMS:
                 arg_params = optarg;
+                return 0;
+        case ARG_KIND:
+                arg_kind = optarg;
+                return 0;
+        case ARG_NAME:
+                arg_name = optarg;
+                return 0;
+        case ARG_CONFIG:
+                arg_config = optarg;
+                return 0;
+        case ARG_SIZE:
+                if (parse_int(optarg, 32, 1024, &arg_size) < 0 || arg_size % 32)
+                        return usage_error(vn, "invalid --size '%s' (expected a multiple of 32, 32..1024)", optarg);
+                return 0;
+        case ARG_EPOCHS:
+                if (parse_int(optarg, 1, 1000000, &arg_epochs) < 0)
+                        return usage_error(vn, "invalid --epochs '%s' (expected 1..1000000)", optarg);
+                return 0;
+        case ARG_PATIENCE:
+                if (parse_int(optarg, 1, 1000000, &arg_patience) < 0)
+                        return usage_error(vn, "invalid --patience '%s' (expected 1..1000000)", optarg);
+                return 0;
+        case ARG_BATCH:
+                if (parse_int(optarg, 1, 256, &arg_batch) < 0)
+                        return usage_error(vn, "invalid --batch '%s' (expected 1..256)", optarg);
+                return 0;
+        case ARG_SEED:
+                if (parse_int(optarg, 0, INT64_MAX, &arg_seed) < 0)
+                        return usage_error(vn, "invalid --seed '%s' (expected an integer >= 0)", optarg);
+                return 0;
+        case ARG_THREADS:
+                if (parse_int(optarg, 0, 256, &arg_threads) < 0)
+                        return usage_error(vn, "invalid --threads '%s' (expected 0..256)", optarg);
                 return 0;
         case ARG_CANDIDATES:
                 arg_candidates = optarg;

@@ -51,6 +51,8 @@ extern const char *arg_camera, *arg_effects, *arg_candidates; /* model */
 extern const char *arg_params;                              /* model create: "name=value,..." */
 extern const char *arg_gt;                                  /* model fit: "proxy" or "truth" */
 extern const char *arg_scenes, *arg_val_scenes;             /* model: "ID,ID,..." */
+extern int64_t arg_size, arg_epochs, arg_patience, arg_batch, arg_seed, arg_threads;  /* train; -1: not given */
+extern const char *arg_kind, *arg_name, *arg_config;
 extern int64_t arg_samples, arg_max_pixels;    /* model; -1: not given */
 
 /* Connects to the daemon, or prints why not (naming the socket, suggesting how to start
@@ -109,6 +111,7 @@ int verb_model_fit(int argc, char **argv);
 int verb_model_compare(int argc, char **argv);
 int verb_model_diagnose(int argc, char **argv);
 int verb_model_report(int argc, char **argv);
+int verb_train_start(int argc, char **argv);
 
 /* Connects and, unless --no-wait, subscribes to job events with Ctrl-C trapped to cancel. */
 int connect_for_job(rpc_client **ret);

@@ -39,6 +39,7 @@ typedef struct rsd_daemon {
         rsd_camera *camera;          /* NULL when no source exists */
         int64_t camera_db_id;        /* cameras.id once known, else 0 */
         rsd_recorder *recorder;      /* the recording in progress, or NULL */
+        int recording_active;        /* recorder != NULL, for other threads (__atomic) */
         rsd_jobs *jobs;              /* background jobs (import, processing) */
         double started_wall;
         uint64_t started_usec;

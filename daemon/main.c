@@ -15,6 +15,7 @@
 #include "daemon/daemon.h"
 #include "daemon/jobs/jobs.h"
 #include "daemon/model/model_jobs.h"
+#include "daemon/vae/vae_train.h"
 #include "daemon/noise/effects.h"
 #include "daemon/notify.h"
 #include "daemon/rpc.h"
@@ -471,6 +472,7 @@ int main(int argc, char **argv) {
                 {"model_fit", rsd_model_fit_run},
                 {"model_compare", rsd_model_compare_run},
                 {"model_diagnose", rsd_model_diagnose_run},
+                {"vae_train", rsd_vae_train_run, .resumable = true},
         };
         if (rsd_jobs_new(d, job_kinds, RSD_ARRAY_SIZE(job_kinds), &d->jobs) < 0)
                 goto out;

@@ -3,6 +3,8 @@ subdir('consolidate')
 subdir('import')
 subdir('noise')
 subdir('model')
+subdir('nn')
+subdir('vae')
 
 # Everything of rsdd but main(), so unit tests link the same code.
 rsdd_lib = static_library('rsdd-core',
@@ -11,12 +13,12 @@ rsdd_lib = static_library('rsdd-core',
   'scene/recorder.c', 'scene/process.c', 'scene/import.c', 'scene/render.c',
   'jobs/jobs.c',
   'image/image.cpp',
-  device_sources, consolidate_sources, import_sources, noise_sources, model_sources,
+  device_sources, consolidate_sources, import_sources, noise_sources, model_sources, nn_sources, vae_model_sources, vae_sources,
   schema_c,
   include_directories : inc,
-  dependencies : [rsd_common_dep, uv_dep, sqlite_dep, opencv_dep, m_dep, thread_dep, import_deps])
+  dependencies : [rsd_common_dep, uv_dep, sqlite_dep, opencv_dep, openblas_dep, m_dep, thread_dep, import_deps])
 rsdd_dep = declare_dependency(link_with : rsdd_lib, include_directories : inc,
-  dependencies : [rsd_common_dep, uv_dep, sqlite_dep, m_dep, thread_dep, import_deps])
+  dependencies : [rsd_common_dep, uv_dep, sqlite_dep, openblas_dep, m_dep, thread_dep, import_deps])
 
 rsdd = executable('rsdd', 'main.c',
   dependencies : [rsdd_dep, usb_dep],

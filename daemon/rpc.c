@@ -14,12 +14,13 @@
 #include "daemon/import/npy.h"
 #include "daemon/jobs/jobs.h"
 #include "daemon/model/model_rpc.h"
+#include "daemon/vae/vae_rpc.h"
 #include "daemon/scene/process.h"
 #include "daemon/scene/recorder.h"
 #include "daemon/scene/render.h"
 #include "proto/errors.h"
 
-#define MAX_PARAMS 10
+#define MAX_PARAMS 16
 #define EXPORT_MAX_COUNT 64
 #define EXPORT_PAGE_BYTES (32u << 20)   /* a page stops growing past this many bytes */
 #define MAX_MODES 64
@@ -1003,6 +1004,9 @@ static const rsd_method methods[] = {
         {"model.compare",    rsd_rpc_model_compare, {"name", "version", "scenes", "label", "samples", "gt"}},
         {"model.diagnose",   rsd_rpc_model_diagnose, {"name", "version", "candidates", "max_pixels", "gt"}},
         {"model.result",     rsd_rpc_model_result,  {"name", "kind", "version", "maps"}},
+        {"train.start",      rsd_rpc_train_start,   {"kind", "name", "scenes", "label", "val_scenes", "size", "epochs",
+                                                     "patience", "batch", "seed", "samples", "val_frames", "threads",
+                                                     "gt", "config"}},
 };
 
 const char *rsd_rpc_method_name(int i) {

@@ -246,6 +246,35 @@ extern "C" int rsd_image_text(uint8_t *rgb, int width, int height, int x, int y,
         }
 }
 
+extern "C" int rsd_image_resize_f32(const float *src, int sw, int sh, float *ret, int dw, int dh, int nearest) {
+        if (!src || !ret || sw <= 0 || sh <= 0 || dw <= 0 || dh <= 0)
+                return -EINVAL;
+        try {
+                cv::Mat in(sh, sw, CV_32FC1, const_cast<float *>(src)), out(dh, dw, CV_32FC1, ret);
+                cv::resize(in, out, cv::Size(dw, dh), 0, 0, nearest ? cv::INTER_NEAREST : cv::INTER_LINEAR);
+                return out.data == (uchar *)ret ? 0 : -EIO;
+        } catch (const cv::Exception &) {
+                return -EIO;
+        } catch (const std::bad_alloc &) {
+                return -ENOMEM;
+        }
+}
+
+extern "C" int rsd_image_resize_u8(const uint8_t *src, int sw, int sh, int channels, uint8_t *ret, int dw, int dh,
+                                   int nearest) {
+        if (!src || !ret || sw <= 0 || sh <= 0 || dw <= 0 || dh <= 0 || channels < 1 || channels > 4)
+                return -EINVAL;
+        try {
+                cv::Mat in(sh, sw, CV_8UC(channels), const_cast<uint8_t *>(src)), out(dh, dw, CV_8UC(channels), ret);
+                cv::resize(in, out, cv::Size(dw, dh), 0, 0, nearest ? cv::INTER_NEAREST : cv::INTER_LINEAR);
+                return out.data == ret ? 0 : -EIO;
+        } catch (const cv::Exception &) {
+                return -EIO;
+        } catch (const std::bad_alloc &) {
+                return -ENOMEM;
+        }
+}
+
 extern "C" int rsd_image_resize_rgb(const uint8_t *src, int sw, int sh, uint8_t *ret, int dw, int dh) {
         if (!src || !ret || sw <= 0 || sh <= 0 || dw <= 0 || dh <= 0)
                 return -EINVAL;

@@ -37,6 +37,10 @@ int rsd_image_colormap(const float *v, const uint8_t *valid, int width, int heig
                        double vmax, uint8_t *ret);
 /* Writes text on RGB8 at (x, y) (baseline left), white on a dark outline; scale 1 ≈ 22 px. */
 int rsd_image_text(uint8_t *rgb, int width, int height, int x, int y, double scale, const char *text);
+/* Resizes `channels` interleaved float32 or uint8 planes: bilinear (cv::INTER_LINEAR, no
+ * anti-aliasing, as the thesis's resizing) or nearest. -EINVAL on bad sizes. */
+int rsd_image_resize_f32(const float *src, int sw, int sh, float *ret, int dw, int dh, int nearest);
+int rsd_image_resize_u8(const uint8_t *src, int sw, int sh, int channels, uint8_t *ret, int dw, int dh, int nearest);
 /* Resizes RGB8 (area interpolation when shrinking, nearest otherwise). */
 int rsd_image_resize_rgb(const uint8_t *src, int sw, int sh, uint8_t *ret, int dw, int dh);
 

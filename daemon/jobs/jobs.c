@@ -236,12 +236,21 @@ bool rsd_job_cancelled(rsd_job_ctx *c) {
         return r;
 }
 
-void rsd_job_progress(rsd_job_ctx *c, double fraction, const char *stage, int64_t scene_id) {
+bool rsd_job_stopping(rsd_job_ctx *c) {
+        uv_mutex_lock(&c->j->lock);
+        bool r = c->j->stop;
+        uv_mutex_unlock(&c->j->lock);
+        return r;
+}
+
+void rsd_job_progress_detail(rsd_job_ctx *c, double fraction, const char *stage, cJSON *detail, bool force) {
         uint64_t now = rsd_now_usec();
-        if (fraction < 1 && now - c->last_progress < PROGRESS_INTERVAL_USEC)
+        if (!force && fraction < 1 && now - c->last_progress < PROGRESS_INTERVAL_USEC) {
+                cJSON_Delete(detail);
                 return;
+        }
         c->last_progress = now;
-        if (now - c->last_progress_db >= PROGRESS_DB_INTERVAL_USEC) {
+        if (force || now - c->last_progress_db >= PROGRESS_DB_INTERVAL_USEC) {
                 c->last_progress_db = now;
                 save_progress(c->j->wstore, c->id, fraction, stage);
         }
@@ -250,11 +259,33 @@ void rsd_job_progress(rsd_job_ctx *c, double fraction, const char *stage, int64_
         cJSON_AddStringToObject(p, "kind", c->kind);
         cJSON_AddNumberToObject(p, "progress", RSD_CLAMP(fraction, 0.0, 1.0));
         cJSON_AddStringToObject(p, "stage", stage ? stage : "");
-        if (scene_id > 0)
-                cJSON_AddNumberToObject(p, "scene_id", (double)scene_id);
-        else
-                cJSON_AddNullToObject(p, "scene_id");
+        cJSON_AddNullToObject(p, "scene_id");
+        if (detail) {
+                cJSON *it;
+                while ((it = detail->child)) {
+                        cJSON_DetachItemViaPointer(detail, it);
+                        cJSON_DeleteItemFromObjectCaseSensitive(p, it->string);
+                        cJSON_AddItemToObject(p, it->string, it);
+                }
+                cJSON_Delete(detail);
+        }
         push_event(c->j, RSD_TOPIC_JOB, "job.progress", p);
+}
+
+void rsd_job_progress(rsd_job_ctx *c, double fraction, const char *stage, int64_t scene_id) {
+        uint64_t now = rsd_now_usec();
+        if (fraction < 1 && now - c->last_progress < PROGRESS_INTERVAL_USEC)
+                return;
+        cJSON *d = NULL;
+        if (scene_id > 0) {
+                d = cJSON_CreateObject();
+                cJSON_AddNumberToObject(d, "scene_id", (double)scene_id);
+        }
+        rsd_job_progress_detail(c, fraction, stage, d, false);
+}
+
+bool rsd_job_recording(rsd_job_ctx *c) {
+        return __atomic_load_n(&c->j->d->recording_active, __ATOMIC_RELAXED) != 0;
 }
 
 int rsd_job_fail(rsd_job_ctx *c, int err, const char *fmt, ...) {
@@ -327,6 +358,15 @@ static void run_one(rsd_jobs *j, int64_t id) {
         const char *state;
         if (r == 0) {
                 state = "done";
+        } else if (stopping && kind->resumable) {
+                /* it checkpointed: the next rsdd runs it on from there */
+                set_state(s, id, "queued", NULL, NULL, false, false);
+                save_progress(s, id, 0, "interrupted by a stop; resumes from its checkpoint");
+                log_info("job %lld (%s): interrupted by the stop, resumes at the next start", (long long)id, c.kind);
+                push_event(j, RSD_TOPIC_JOB, "job.state", state_event(id, c.kind, "queued", NULL, NULL));
+                cJSON_Delete(c.result);
+                cJSON_Delete(c.params);
+                return;
         } else if (cancelled && !stopping) {
                 state = "cancelled";
                 snprintf(c.error, sizeof(c.error), "cancelled");
@@ -396,15 +436,33 @@ static int enqueue(rsd_jobs *j, int64_t id) {
         return r;
 }
 
-/* Interrupted jobs fail; queued ones run again. */
+/* Interrupted jobs fail, except resumable ones, which are queued again; queued ones run again. */
 static int recover(rsd_jobs *j) {
         rsd_store *s = j->d->store;
         char now[32];
         now_iso(now, sizeof(now));
         sqlite3_stmt *st;
-        int rc = sqlite3_prepare_v2(rsd_store_db(s), "UPDATE jobs SET state = 'failed', finished_at = ?1, "
-                                    "error = 'interrupted: rsdd stopped while it ran' WHERE state = 'running'",
-                                    -1, &st, NULL);
+        int rc;
+        for (int i = 0; i < j->n_kinds; i++) {
+                if (!j->kinds[i].resumable)
+                        continue;
+                rc = sqlite3_prepare_v2(rsd_store_db(s), "UPDATE jobs SET state = 'queued', stage = 'interrupted; "
+                                        "resumes from its checkpoint' WHERE state = 'running' AND kind = ?1",
+                                        -1, &st, NULL);
+                if (rc != SQLITE_OK)
+                        return rsd_store_fail(s, rc);
+                sqlite3_bind_text(st, 1, j->kinds[i].name, -1, SQLITE_STATIC);
+                rc = sqlite3_step(st);
+                sqlite3_finalize(st);
+                if (rc != SQLITE_DONE)
+                        return rsd_store_fail(s, rc);
+                if (sqlite3_changes(rsd_store_db(s)) > 0)
+                        log_warning("%d %s job(s) were interrupted by an earlier stop and resume from their checkpoint",
+                                    sqlite3_changes(rsd_store_db(s)), j->kinds[i].name);
+        }
+        rc = sqlite3_prepare_v2(rsd_store_db(s), "UPDATE jobs SET state = 'failed', finished_at = ?1, "
+                                "error = 'interrupted: rsdd stopped while it ran' WHERE state = 'running'",
+                                -1, &st, NULL);
         if (rc != SQLITE_OK)
                 return rsd_store_fail(s, rc);
         sqlite3_bind_text(st, 1, now, -1, SQLITE_TRANSIENT);

@@ -3,7 +3,9 @@
  * The loop thread submits and cancels; the worker runs one job at a time with its own
  * database connection, reports progress and notifications back to the loop through
  * uv_async (the loop sends them to clients), and records the outcome. A job found
- * 'running' at start-up was interrupted and is marked failed; 'queued' ones run again.
+ * 'running' at start-up was interrupted: it is marked failed, unless its kind is resumable
+ * (training checkpoints its state), then it is queued again; 'queued' ones run again. A
+ * resumable job interrupted by a clean stop is queued again too.
  * (The issue on the job scheduler grows this into priorities, limits and more workers.) */
 #pragma once
 #include <cJSON.h>
@@ -22,6 +24,7 @@ typedef int (*rsd_job_run_fn)(rsd_job_ctx *ctx);
 typedef struct rsd_job_kind {
         const char *name;
         rsd_job_run_fn run;
+        bool resumable;         /* run() picks up its own checkpoint when it runs again */
 } rsd_job_kind;
 
 int rsd_jobs_new(rsd_daemon *d, const rsd_job_kind *kinds, int n_kinds, rsd_jobs **ret);
@@ -43,8 +46,15 @@ rsd_store *rsd_job_store(rsd_job_ctx *c);
 const cJSON *rsd_job_params(rsd_job_ctx *c);
 int64_t rsd_job_id(rsd_job_ctx *c);
 bool rsd_job_cancelled(rsd_job_ctx *c);
+/* The cancel is rsdd stopping, not a user's job.cancel (a resumable job keeps its checkpoint). */
+bool rsd_job_stopping(rsd_job_ctx *c);
 /* Throttled to about ten notifications a second; fraction in [0, 1]. */
 void rsd_job_progress(rsd_job_ctx *c, double fraction, const char *stage, int64_t scene_id);
+/* The same with details for the client (merged into the job.progress params, e.g. epoch and
+ * losses); takes detail. force: send even if the last one was less than 0.1 s ago. */
+void rsd_job_progress_detail(rsd_job_ctx *c, double fraction, const char *stage, cJSON *detail, bool force);
+/* A recording is in progress (thread-safe): long jobs yield the cores to it. */
+bool rsd_job_recording(rsd_job_ctx *c);
 int rsd_job_fail(rsd_job_ctx *c, int err, const char *fmt, ...) __attribute__((format(printf, 3, 4)));
 void rsd_job_set_result(rsd_job_ctx *c, cJSON *result);   /* takes it */
 /* Queues a notification for the loop to send (e.g. scene.state); takes params. */

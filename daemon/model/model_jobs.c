@@ -17,6 +17,7 @@
 #include "daemon/noise/diagnose.h"
 #include "daemon/noise/fit.h"
 #include "daemon/noise/stats.h"
+#include "daemon/vae/vae_gen.h"
 
 #define DEFAULT_MAX_PIXELS 40000        /* per scene for fitting; enough for 1e-3 relative CIs */
 #define DEFAULT_SAMPLES 16              /* generator frames per pixel for the CRPS */
@@ -198,12 +199,14 @@ static void compare_out_done(compare_out *o) {
 /* Scores the model on one scene: explicit prediction per pixel, M sampled frames for the
  * CRPS, then the measured frames streamed once (into the comparison and, when d is given,
  * into statistics for held-out likelihoods). Pixels with a proxy-GT depth are scored. */
-static int scene_compare(rsd_job_ctx *c, const rsd_noise_model *m, const rsd_noise_scene *sc, int n_samples,
+static int scene_compare(rsd_job_ctx *c, const rsd_generator *gen, const rsd_noise_scene *sc, int n_samples,
                          compare_out *out, const rsd_fit_subsample *sub, rsd_fit_data *d, progress_span *prog) {
+        const rsd_noise_model *m = gen->phys;
         size_t n = (size_t)sc->width * (size_t)sc->height;
         rsd_pixel_features *pf = malloc(n * sizeof(*pf));
         uint8_t *mask = malloc(n);
         uint16_t *z16 = malloc(n * sizeof(uint16_t));
+        float *gen_m = gen->vae ? malloc(n * sizeof(float) * (size_t)n_samples) : NULL;
         rsd_cmp_pred pred = {0};
         rsd_cmp_samples smp = {0};
         rsd_cmp_acc acc = {0};
@@ -214,7 +217,7 @@ static int scene_compare(rsd_job_ctx *c, const rsd_noise_model *m, const rsd_noi
         int k;
 
         rsd_cmp_params_init(&cp);
-        if (!pf || !mask || !z16 || rsd_cmp_pred_init(&pred, sc->width, sc->height) < 0 ||
+        if (!pf || !mask || !z16 || (gen->vae && !gen_m) || rsd_cmp_pred_init(&pred, sc->width, sc->height) < 0 ||
             rsd_cmp_samples_init(&smp, sc->width, sc->height, n_samples) < 0) {
                 k = rsd_job_fail(c, -ENOMEM, "out of memory");
                 goto out;
@@ -227,10 +230,26 @@ static int scene_compare(rsd_job_ctx *c, const rsd_noise_model *m, const rsd_noi
                         continue;
                 }
                 rsd_pixel_pred pp;
-                if (rsd_noise_model_predict(m, &sc->cam, &pf[i], -1, &pp) == 0)
+                if (m && rsd_noise_model_predict(m, &sc->cam, &pf[i], -1, &pp) == 0)
                         rsd_cmp_pred_set_pixel(&pred, i, &pp);
         }
-        for (int j = 0; j < n_samples; j++) {
+        if (gen->vae) {
+                /* no likelihood: the prediction is estimated from the generator's samples */
+                k = rsd_vae_gen_frames(gen->vae, sc->gt_m, sc->color, sc->width, sc->height, n_samples,
+                                       rsd_hash64((uint64_t)sc->id * 1000003u), gen_m);
+                for (int j = 0; k == 0 && j < n_samples; j++)
+                        k = rsd_cmp_samples_add_m(&smp, gen_m + (size_t)j * n);
+                if (k < 0) {
+                        k = rsd_job_fail(c, k, "scene %" PRId64 ": generating frames failed: %s", sc->id, strerror(-k));
+                        goto out;
+                }
+                rsd_cmp_pred_done(&pred);
+                if ((k = rsd_cmp_pred_from_samples(&smp, 0, &pred)) < 0) {
+                        k = rsd_job_fail(c, k, "out of memory");
+                        goto out;
+                }
+        }
+        for (int j = 0; m && j < n_samples; j++) {
                 /* seeded by scene and sample, so a comparison is reproducible */
                 k = rsd_noise_model_sample(m, &sc->cam, sc->gt_m, pf, rsd_hash64((uint64_t)sc->id * 1000003u + (uint64_t)j),
                                            z16);
@@ -328,11 +347,12 @@ out:
         free(pf);
         free(mask);
         free(z16);
+        free(gen_m);
         return k;
 }
 
 /* Compares the model on scenes ids[0..n); fills out. prog covers [base, base + span). */
-static int compare_scenes(rsd_job_ctx *c, const rsd_noise_model *m, const int64_t *ids, int n, int n_samples,
+static int compare_scenes(rsd_job_ctx *c, const rsd_generator *gen, const int64_t *ids, int n, int n_samples,
                           double base, double span, compare_out *out) {
         memset(out, 0, sizeof(*out));
         if (rsd_scores_pool_new(&out->pool) < 0)
@@ -341,12 +361,12 @@ static int compare_scenes(rsd_job_ctx *c, const rsd_noise_model *m, const int64_
         out->maps_json = cJSON_CreateArray();
         for (int i = 0; i < n; i++) {
                 rsd_noise_scene sc;
-                int k = scene_load(c, ids[i], rsd_noise_model_camera(m), &sc);
+                int k = scene_load(c, ids[i], gen->camera, &sc);
                 if (k < 0)
                         return k;
                 progress_span prog = {.c = c, .base = base + span * i / n, .span = span / n, .scene_id = sc.id,
                                       .what = "scoring", .n_kept = sc.n_kept};
-                k = scene_compare(c, m, &sc, n_samples, out, NULL, NULL, &prog);
+                k = scene_compare(c, gen, &sc, n_samples, out, NULL, NULL, &prog);
                 rsd_noise_scene_free(&sc);
                 if (k < 0)
                         return k;
@@ -471,6 +491,11 @@ int rsd_model_fit_run(rsd_job_ctx *c) {
 
         if ((k = load_version(c, &v, false)) < 0)
                 return k;
+        if (strcmp(v.kind, "vae") == 0) {
+                k = rsd_job_fail(c, -EINVAL, "model \"%s\" is a VAE: it is trained (rsdctl train start), not fitted",
+                                 v.name);
+                goto out;
+        }
         if ((k = rsd_model_build(&v, &m)) < 0) {
                 k = rsd_job_fail(c, k, "model \"%s\" version %d cannot be built: %s", v.name, v.version, strerror(-k));
                 goto out;
@@ -521,7 +546,8 @@ int rsd_model_fit_run(rsd_job_ctx *c) {
                 goto out;
         }
         int n_samples = (int)param_num(p, "samples", DEFAULT_SAMPLES);
-        if (n_val > 0 && (k = compare_scenes(c, m, val_ids, n_val, n_samples, 0.7, 0.3, &co)) < 0)
+        rsd_generator gen = {.phys = m, .camera = v.camera};
+        if (n_val > 0 && (k = compare_scenes(c, &gen, val_ids, n_val, n_samples, 0.7, 0.3, &co)) < 0)
                 goto out;
 
         cJSON *fit = cJSON_CreateObject();
@@ -596,20 +622,90 @@ static int compare_scenes_default(rsd_job_ctx *c, const rsd_model_version *v, in
         return 0;
 }
 
+/* The generator of a version: its physical model, or its VAE's decoder. */
+static int generator_open(rsd_job_ctx *c, const rsd_model_version *v, int n_samples, rsd_generator *g) {
+        memset(g, 0, sizeof(*g));
+        g->camera = v->camera;
+        int k;
+        if (strcmp(v->kind, "vae") != 0) {
+                rsd_noise_model *m = NULL;
+                if ((k = rsd_model_build(v, &m)) < 0)
+                        return rsd_job_fail(c, k, "model \"%s\" version %d cannot be built", v->name, v->version);
+                g->phys = m;
+                return 0;
+        }
+        uint8_t *w = NULL;
+        size_t len = 0;
+        char err[256] = "";
+        if ((k = rsd_model_vae_weights(rsd_job_store(c), v->model_id, v->version, &w, &len)) < 0)
+                return rsd_job_fail(c, k, "model \"%s\" version %d: cannot read its weights: %s", v->name, v->version,
+                                    k == -ENOENT ? "none stored" : rsd_store_errmsg(rsd_job_store(c)));
+        k = rsd_vae_gen_new(w, len, n_samples < 8 ? n_samples : 8, &g->vae, err, sizeof(err));
+        free(w);
+        if (k < 0)
+                return rsd_job_fail(c, k, "model \"%s\" version %d: its weights do not load: %s", v->name, v->version,
+                                    err);
+        return 0;
+}
+
+void rsd_generator_close(rsd_generator *g) {
+        rsd_noise_model_free((rsd_noise_model *)g->phys);
+        rsd_vae_gen_free(g->vae);
+        memset(g, 0, sizeof(*g));
+}
+
+/* Scores a version on scenes, stores the comparison; *ret_cmp (may be NULL) gets its JSON. */
+static int score_version(rsd_job_ctx *c, const rsd_generator *gen, const rsd_model_version *v, const int64_t *ids,
+                         int n, int n_samples, double base, double span, int64_t *ret_rid, cJSON **ret_cmp) {
+        compare_out co = {0};
+        int k = compare_scenes(c, gen, ids, n, n_samples, base, span, &co);
+        if (k < 0) {
+                compare_out_done(&co);
+                return k;
+        }
+        cJSON *cmp = comparison_json(c, v, ids, n, n_samples, &co);
+        k = rsd_model_result_save(rsd_job_store(c), v->model_id, v->version, "comparison", rsd_job_id(c), cmp, co.maps,
+                                  co.n_maps, ret_rid);
+        compare_out_done(&co);
+        if (k < 0) {
+                cJSON_Delete(cmp);
+                return rsd_job_fail(c, k, "cannot store the comparison: %s", rsd_store_errmsg(rsd_job_store(c)));
+        }
+        if (ret_cmp)
+                *ret_cmp = cmp;
+        else
+                cJSON_Delete(cmp);
+        return 0;
+}
+
+int rsd_model_score_version(rsd_job_ctx *c, const rsd_model_version *v, const int64_t *ids, int n, int n_samples,
+                            double base, double span, cJSON **ret_scores) {
+        rsd_generator gen;
+        cJSON *cmp = NULL;
+        int k = generator_open(c, v, n_samples, &gen);
+        if (k < 0)
+                return k;
+        k = score_version(c, &gen, v, ids, n, n_samples, base, span, NULL, &cmp);
+        rsd_generator_close(&gen);
+        if (k < 0)
+                return k;
+        *ret_scores = cJSON_DetachItemFromObjectCaseSensitive(cmp, "scores");
+        cJSON_Delete(cmp);
+        return 0;
+}
+
 int rsd_model_compare_run(rsd_job_ctx *c) {
         const cJSON *p = rsd_job_params(c);
         rsd_model_version v;
-        rsd_noise_model *m = NULL;
-        compare_out co = {0};
+        rsd_generator gen = {0};
         int64_t *ids = NULL;
         int n = 0, k;
 
         if ((k = load_version(c, &v, false)) < 0)
                 return k;
-        if ((k = rsd_model_build(&v, &m)) < 0) {
-                k = rsd_job_fail(c, k, "model \"%s\" version %d cannot be built", v.name, v.version);
+        int n_samples = (int)param_num(p, "samples", DEFAULT_SAMPLES);
+        if ((k = generator_open(c, &v, n_samples, &gen)) < 0)
                 goto out;
-        }
         /* an unfitted version made by add-effect is scored on its parent's held-out scenes */
         if (!v.fit && v.parent > 0) {
                 rsd_model_version pv;
@@ -621,29 +717,34 @@ int rsd_model_compare_run(rsd_job_ctx *c) {
         }
         if ((k = compare_scenes_default(c, &v, &ids, &n)) < 0)
                 goto out;
-        int n_samples = (int)param_num(p, "samples", DEFAULT_SAMPLES);
-        if ((k = compare_scenes(c, m, ids, n, n_samples, 0, 1, &co)) < 0)
-                goto out;
-        cJSON *cmp = comparison_json(c, &v, ids, n, n_samples, &co);
+        cJSON *cmp = NULL;
         int64_t rid = 0;
-        k = rsd_model_result_save(rsd_job_store(c), v.model_id, v.version, "comparison", rsd_job_id(c), cmp, co.maps,
-                                  co.n_maps, &rid);
-        if (k < 0) {
-                cJSON_Delete(cmp);
-                k = rsd_job_fail(c, k, "cannot store the comparison: %s", rsd_store_errmsg(rsd_job_store(c)));
+        if ((k = score_version(c, &gen, &v, ids, n, n_samples, 0, 1, &rid, &cmp)) < 0)
                 goto out;
-        }
         /* the job's result is the summary; tables and maps come with model.result */
         cJSON_DeleteItemFromObject(cmp, "tables");
         cJSON_AddNumberToObject(cmp, "result_id", (double)rid);
         rsd_job_set_result(c, cmp);
         k = 0;
 out:
-        compare_out_done(&co);
-        rsd_noise_model_free(m);
+        rsd_generator_close(&gen);
         rsd_model_version_done(&v);
         free(ids);
         return k;
+}
+
+/* ---- for other jobs (vae_train) ---- */
+
+int rsd_model_job_scenes(rsd_job_ctx *c, int64_t **ret, int *ret_n) {
+        return job_scenes(c, ret, ret_n);
+}
+
+int rsd_model_job_split(rsd_job_ctx *c, const int64_t *ids, int n, bool *is_val) {
+        return job_split(c, ids, n, is_val);
+}
+
+int rsd_model_job_scene_load(rsd_job_ctx *c, int64_t id, rsd_noise_camera_kind kind, rsd_noise_scene *sc) {
+        return scene_load(c, id, kind, sc);
 }
 
 /* ---- model_diagnose ---- */
@@ -795,6 +896,11 @@ int rsd_model_diagnose_run(rsd_job_ctx *c) {
 
         if ((k = load_version(c, &v, true)) < 0)
                 return k;
+        if (strcmp(v.kind, "vae") == 0) {
+                k = rsd_job_fail(c, -EINVAL, "model \"%s\" is a VAE: diagnosis adds physical effects to a physical "
+                                 "model (compare the VAE with rsdctl model compare)", v.name);
+                goto out;
+        }
         if (!v.fitted || !v.fit) {
                 k = rsd_job_fail(c, -EINVAL, "model \"%s\" version %d is not fitted (rsdctl model fit)", v.name,
                                  v.version);

@@ -237,6 +237,11 @@ static int change_effect(rsd_daemon *d, const cJSON *params, rsd_reply *r, bool 
         int k = rsd_model_version_load(d->store, name, 0, &v);
         if (k < 0)
                 return model_error(d, r, k, name, 0);
+        if (strcmp(v.kind, "vae") == 0) {
+                rsd_model_version_done(&v);
+                return rsd_reply_error(r, RSD_RPC_INVALID_STATE, "model \"%s\" is a VAE: it has no physical effects",
+                                       name);
+        }
         rsd_noise_model *old = NULL, *m = NULL;
         char *list = NULL;
         cJSON *pj = NULL;
@@ -355,6 +360,11 @@ static int submit_model_job(rsd_daemon *d, const cJSON *params, rsd_reply *r, co
         }
         if (k < 0)
                 return model_error(d, r, k, name, (int)version);
+        if (strcmp(v.kind, "vae") == 0 && strcmp(kind, "model_compare") != 0) {
+                rsd_model_version_done(&v);
+                return rsd_reply_error(r, RSD_RPC_INVALID_STATE, "model \"%s\" is a VAE: it is trained (train.start), "
+                                       "not fitted or diagnosed; model.compare scores it", name);
+        }
         const char *gt;
         if (rsd_rpc_param_str(r, params, "gt", 8, &gt) < 0) {
                 rsd_model_version_done(&v);

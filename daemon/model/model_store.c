@@ -156,7 +156,7 @@ static int version_query(rsd_store *s, const char *name, int version, bool fitte
         memset(v, 0, sizeof(*v));
         int rc = sqlite3_prepare_v2(rsd_store_db(s),
                                     "SELECT m.id, m.name, m.camera, v.version, v.parent, v.change, v.effects, v.params, "
-                                    "v.fitted, v.fit, v.scores, v.created_at FROM noise_models m JOIN "
+                                    "v.fitted, v.fit, v.scores, v.created_at, m.kind FROM noise_models m JOIN "
                                     "noise_model_versions v ON v.model_id = m.id WHERE m.name = ?1 AND "
                                     "(?2 = 0 OR v.version = ?2) AND (?3 = 0 OR v.fitted = 1) "
                                     "ORDER BY v.version DESC LIMIT 1", -1, &st, NULL);
@@ -181,6 +181,7 @@ static int version_query(rsd_store *s, const char *name, int version, bool fitte
                 v->fit = column_json(st, 9);
                 v->scores = column_json(st, 10);
                 snprintf(v->created_at, sizeof(v->created_at), "%s", (const char *)sqlite3_column_text(st, 11));
+                snprintf(v->kind, sizeof(v->kind), "%s", (const char *)sqlite3_column_text(st, 12));
                 if (!v->effects || !cJSON_IsArray(v->params))
                         r = -ENOMEM;
         } else
@@ -210,6 +211,94 @@ int rsd_model_delete(rsd_store *s, const char *name) {
         if (rc != SQLITE_DONE)
                 return rsd_store_fail(s, rc);
         return sqlite3_changes(rsd_store_db(s)) > 0 ? 0 : -ENOENT;
+}
+
+int rsd_model_vae_create(rsd_store *s, const char *name, rsd_noise_camera_kind cam, const cJSON *fit,
+                         const cJSON *scores, const char *config_json, const uint8_t *weights, size_t len) {
+        char now[40];
+        sqlite3_stmt *st;
+        now_iso(now, sizeof(now));
+        int k = rsd_store_begin(s);
+        if (k < 0)
+                return k;
+        int rc = sqlite3_prepare_v2(rsd_store_db(s), "INSERT INTO noise_models (name, camera, created_at, kind) "
+                                    "VALUES (?1, ?2, ?3, 'vae')", -1, &st, NULL);
+        if (rc == SQLITE_OK) {
+                sqlite3_bind_text(st, 1, name, -1, SQLITE_TRANSIENT);
+                sqlite3_bind_text(st, 2, rsd_noise_camera_kind_name(cam), -1, SQLITE_STATIC);
+                sqlite3_bind_text(st, 3, now, -1, SQLITE_TRANSIENT);
+                rc = sqlite3_step(st);
+                sqlite3_finalize(st);
+        }
+        if (rc == SQLITE_CONSTRAINT)
+                k = -EEXIST;
+        else if (rc != SQLITE_DONE)
+                k = rsd_store_fail(s, rc);
+        int64_t model_id = sqlite3_last_insert_rowid(rsd_store_db(s));
+        cJSON *no_params = cJSON_CreateArray();
+        if (k == 0)
+                k = rsd_model_version_add(s, model_id, 0, "train", "", no_params, true, fit, scores, NULL);
+        cJSON_Delete(no_params);
+        if (k == 0) {
+                rc = sqlite3_prepare_v2(rsd_store_db(s), "INSERT INTO vae_weights (model_id, version, config, weights) "
+                                        "VALUES (?1, 1, ?2, ?3)", -1, &st, NULL);
+                if (rc == SQLITE_OK) {
+                        sqlite3_bind_int64(st, 1, model_id);
+                        sqlite3_bind_text(st, 2, config_json, -1, SQLITE_TRANSIENT);
+                        sqlite3_bind_blob64(st, 3, weights, len, SQLITE_STATIC);
+                        rc = sqlite3_step(st);
+                        sqlite3_finalize(st);
+                }
+                if (rc != SQLITE_DONE)
+                        k = rsd_store_fail(s, rc);
+        }
+        if (k == 0)
+                k = rsd_store_commit(s);
+        if (k < 0)
+                sqlite3_exec(rsd_store_db(s), "ROLLBACK", NULL, NULL, NULL);
+        return k;
+}
+
+int rsd_model_vae_weights(rsd_store *s, int64_t model_id, int version, uint8_t **ret, size_t *ret_len) {
+        sqlite3_stmt *st;
+        int rc = sqlite3_prepare_v2(rsd_store_db(s), "SELECT weights FROM vae_weights WHERE model_id = ?1 AND "
+                                    "version = ?2", -1, &st, NULL);
+        if (rc != SQLITE_OK)
+                return rsd_store_fail(s, rc);
+        sqlite3_bind_int64(st, 1, model_id);
+        sqlite3_bind_int(st, 2, version);
+        rc = sqlite3_step(st);
+        int k = 0;
+        if (rc == SQLITE_ROW) {
+                size_t n = (size_t)sqlite3_column_bytes(st, 0);
+                uint8_t *b = malloc(n ? n : 1);
+                if (!b)
+                        k = -ENOMEM;
+                else {
+                        memcpy(b, sqlite3_column_blob(st, 0), n);
+                        *ret = b;
+                        *ret_len = n;
+                }
+        } else
+                k = rc == SQLITE_DONE ? -ENOENT : rsd_store_fail(s, rc);
+        sqlite3_finalize(st);
+        return k;
+}
+
+int rsd_model_version_set_scores(rsd_store *s, int64_t model_id, int version, const cJSON *scores) {
+        sqlite3_stmt *st;
+        int rc = sqlite3_prepare_v2(rsd_store_db(s), "UPDATE noise_model_versions SET scores = ?3 WHERE model_id = ?1 "
+                                    "AND version = ?2", -1, &st, NULL);
+        if (rc != SQLITE_OK)
+                return rsd_store_fail(s, rc);
+        char *txt = cJSON_PrintUnformatted(scores);
+        sqlite3_bind_int64(st, 1, model_id);
+        sqlite3_bind_int(st, 2, version);
+        sqlite3_bind_text(st, 3, txt, -1, SQLITE_TRANSIENT);
+        rc = sqlite3_step(st);
+        sqlite3_finalize(st);
+        free(txt);
+        return rc == SQLITE_DONE ? 0 : rsd_store_fail(s, rc);
 }
 
 int rsd_model_build(const rsd_model_version *v, rsd_noise_model **ret) {
@@ -289,6 +378,7 @@ cJSON *rsd_model_version_json(const rsd_model_version *v) {
         else
                 cJSON_AddNullToObject(o, "parent");
         cJSON_AddStringToObject(o, "camera", rsd_noise_camera_kind_name(v->camera));
+        cJSON_AddStringToObject(o, "kind", v->kind[0] ? v->kind : "physical");
         cJSON_AddStringToObject(o, "change", v->change);
         cJSON_AddItemToObject(o, "effects", effects_array(v->effects));
         cJSON_AddBoolToObject(o, "fitted", v->fitted);
@@ -303,7 +393,7 @@ int rsd_model_history_json(rsd_store *s, const char *name, cJSON **ret) {
         sqlite3_stmt *st;
         int rc = sqlite3_prepare_v2(rsd_store_db(s),
                                     "SELECT m.camera, v.version, v.parent, v.change, v.effects, v.fitted, v.scores, "
-                                    "v.created_at, v.fit FROM noise_models m JOIN noise_model_versions v ON v.model_id = "
+                                    "v.created_at, v.fit, m.kind FROM noise_models m JOIN noise_model_versions v ON v.model_id = "
                                     "m.id WHERE m.name = ?1 ORDER BY v.version", -1, &st, NULL);
         if (rc != SQLITE_OK)
                 return rsd_store_fail(s, rc);
@@ -312,8 +402,10 @@ int rsd_model_history_json(rsd_store *s, const char *name, cJSON **ret) {
         cJSON_AddStringToObject(o, "name", name);
         int n = 0;
         while ((rc = sqlite3_step(st)) == SQLITE_ROW) {
-                if (n++ == 0)
+                if (n++ == 0) {
                         cJSON_AddStringToObject(o, "camera", (const char *)sqlite3_column_text(st, 0));
+                        cJSON_AddStringToObject(o, "kind", (const char *)sqlite3_column_text(st, 9));
+                }
                 cJSON *e = cJSON_CreateObject();
                 cJSON_AddNumberToObject(e, "version", sqlite3_column_int(st, 1));
                 if (sqlite3_column_type(st, 2) == SQLITE_NULL)
@@ -349,7 +441,7 @@ int rsd_model_list_json(rsd_store *s, cJSON **ret) {
         int rc = sqlite3_prepare_v2(rsd_store_db(s),
                                     "SELECT m.name, m.camera, m.created_at, v.version, v.effects, v.fitted, v.scores, "
                                     "(SELECT max(version) FROM noise_model_versions f WHERE f.model_id = m.id AND "
-                                    "f.fitted = 1) FROM noise_models m JOIN noise_model_versions v ON v.model_id = m.id "
+                                    "f.fitted = 1), m.kind FROM noise_models m JOIN noise_model_versions v ON v.model_id = m.id "
                                     "AND v.version = (SELECT max(version) FROM noise_model_versions x WHERE x.model_id = "
                                     "m.id) ORDER BY m.name", -1, &st, NULL);
         if (rc != SQLITE_OK)
@@ -359,6 +451,7 @@ int rsd_model_list_json(rsd_store *s, cJSON **ret) {
                 cJSON *e = cJSON_CreateObject();
                 cJSON_AddStringToObject(e, "name", (const char *)sqlite3_column_text(st, 0));
                 cJSON_AddStringToObject(e, "camera", (const char *)sqlite3_column_text(st, 1));
+                cJSON_AddStringToObject(e, "kind", (const char *)sqlite3_column_text(st, 8));
                 cJSON_AddStringToObject(e, "created_at", (const char *)sqlite3_column_text(st, 2));
                 cJSON_AddNumberToObject(e, "version", sqlite3_column_int(st, 3));
                 cJSON_AddItemToObject(e, "effects", effects_array((const char *)sqlite3_column_text(st, 4)));

@@ -18,6 +18,7 @@ typedef struct rsd_model_version {
         int64_t model_id;
         char name[RSD_MODEL_NAME_MAX + 1];
         rsd_noise_camera_kind camera;
+        char kind[16];                  /* "physical" or "vae" */
         int version, parent;            /* parent 0: none */
         char change[96];
         char *effects;                  /* "id,id,..." */
@@ -45,6 +46,16 @@ int rsd_model_fitted_load(rsd_store *s, const char *name, rsd_model_version *ret
 int rsd_model_version_add(rsd_store *s, int64_t model_id, int parent, const char *change, const char *effects,
                           const cJSON *params, bool fitted, const cJSON *fit, const cJSON *scores, int *ret_version);
 int rsd_model_delete(rsd_store *s, const char *name);
+
+/* A VAE model: the model row (kind 'vae') and version 1 (change 'train', fitted) with its
+ * training record (fit), held-out scores (may be NULL) and weights, in one transaction.
+ * -EEXIST: the name is taken. */
+int rsd_model_vae_create(rsd_store *s, const char *name, rsd_noise_camera_kind cam, const cJSON *fit,
+                         const cJSON *scores, const char *config_json, const uint8_t *weights, size_t len);
+/* The weights of a VAE version; *ret malloc'd. -ENOENT. */
+int rsd_model_vae_weights(rsd_store *s, int64_t model_id, int version, uint8_t **ret, size_t *ret_len);
+/* Sets a version's held-out scores. */
+int rsd_model_version_set_scores(rsd_store *s, int64_t model_id, int version, const cJSON *scores);
 
 /* The model of a version: its effects with the stored parameter values (unknown names are
  * ignored, missing ones keep the camera default). */

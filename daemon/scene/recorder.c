@@ -167,6 +167,7 @@ static void recorder_finish(rsd_recorder *r, const char *state, const char *reas
         emit_progress(r);
         emit_state(d, r->scene_id, state, reason);
         d->recorder = NULL;
+        __atomic_store_n(&d->recording_active, 0, __ATOMIC_RELAXED);
         rsd_daemon_status_changed(d);
         /* r itself goes when its last encode returns: see recorder_free_if_idle(). */
 }
@@ -392,6 +393,7 @@ int rsd_recorder_start(rsd_daemon *d, const rsd_record_params *p, int64_t *ret_s
         r->height = p->mode.height;
         r->start_usec = r->last_progress_usec = rsd_now_usec();
         d->recorder = r;
+        __atomic_store_n(&d->recording_active, 1, __ATOMIC_RELAXED);
         k = cam->ops->start(cam, &p->mode);
         if (k < 0) {
                 char why[200];

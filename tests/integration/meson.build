@@ -16,6 +16,7 @@ integration_tests = [
   ['test_watchdog', 120],
   ['test_consolidation', 240],
   ['test_noise_model', 400],
+  ['test_vae_train', 400],
 ]
 
 # tests/meson.build's test_env sets RSD_BUILD_DIR, RSD_SOURCE_DIR and the sanitizer options.

@@ -10,6 +10,9 @@ unit_tests = {
   'noise_fit' : ['test_noise_fit.c'],
   'noise_compare' : ['test_noise_compare.c'],
   'noise_diagnose' : ['test_noise_diagnose.c'],
+  'nn' : ['test_nn.c'],
+  'vae' : ['test_vae.c'],
+  'vae_gen' : ['test_vae_gen.c'],
 }
 foreach name, srcs : unit_tests
   exe = executable('test_' + name, srcs,
@@ -27,6 +30,11 @@ test('npy', executable('test_npy', 'test_npy.c', dependencies : [rsdd_dep], incl
 
 bench_consolidate = executable('bench_consolidate', '../bench/bench_consolidate.c',
   dependencies : [rsdd_dep], include_directories : inc)
+
+# The C VAE against the PyTorch reference (scripts/make-vae-fixtures, tests/data/vae/), and its benchmark.
+test('vae_torch', executable('test_vae_torch', 'test_vae_torch.c', dependencies : [rsdd_dep], include_directories : inc),
+  args : [meson.project_source_root() / 'tests' / 'data' / 'vae', python.full_path()], suite : 'unit', env : test_env, timeout : 300)
+bench_vae = executable('bench_vae', '../bench/bench_vae.c', dependencies : [rsdd_dep], include_directories : inc)
 
 # The HTML report writer (client/report.c, built in here); its sample maps use the daemon's
 # colour map and PNG encoder. With an argument it writes the sample page, which

@@ -1,0 +1,403 @@
+/* Convolution and transposed convolution: im2col/col2im + GEMM over tiles of samples, and
+ * the direct loops that test them. */
+#include <errno.h>
+#include <string.h>
+
+#include "daemon/nn/conv.h"
+#include "daemon/nn/nn.h"
+
+/* A tile's GEMM gets about this many columns (samples × small-side pixels): below it
+ * OpenBLAS runs far from peak, and deep layers at small sizes have only 4..64 pixels. */
+#define TILE_COLUMNS 1024
+/* Scratch may grow past one sample's im2col up to this for the sake of a wider tile. */
+#define TILE_COL_FLOATS ((size_t)8 << 20)
+
+int rsd_conv_shape_conv(rsd_conv_shape *s, int n, int cin, int cout, int h, int w, int k, int stride, int pad) {
+        if (n < 1 || cin < 1 || cout < 1 || k < 1 || stride < 1 || pad < 0 || h + 2 * pad < k || w + 2 * pad < k)
+                return -EINVAL;
+        *s = (rsd_conv_shape){ .n = n, .cin = cin, .cout = cout, .h = h, .w = w, .k = k, .stride = stride, .pad = pad };
+        s->ho = (h + 2 * pad - k) / stride + 1;
+        s->wo = (w + 2 * pad - k) / stride + 1;
+        return 0;
+}
+
+int rsd_conv_shape_convT(rsd_conv_shape *s, int n, int cin, int cout, int hi, int wi, int k, int stride, int pad) {
+        if (n < 1 || cin < 1 || cout < 1 || k < 1 || stride < 1 || pad < 0 || hi < 1 || wi < 1)
+                return -EINVAL;
+        int h = (hi - 1) * stride - 2 * pad + k, w = (wi - 1) * stride - 2 * pad + k;
+        if (h < 1 || w < 1)
+                return -EINVAL;
+        *s = (rsd_conv_shape){ .n = n, .cin = cin, .cout = cout, .h = h, .w = w, .ho = hi, .wo = wi,
+                               .k = k, .stride = stride, .pad = pad };
+        return 0;
+}
+
+/* Rows of the column matrix: one per (big-side channel, kh, kw). */
+static size_t col_rows(const rsd_conv_shape *s, bool transposed) {
+        return (size_t)(transposed ? s->cout : s->cin) * s->k * s->k;
+}
+
+static int pick_tile(const rsd_conv_shape *s, bool transposed) {
+        size_t hw = (size_t)s->ho * s->wo, rows = col_rows(s, transposed);
+        size_t t = (TILE_COLUMNS + hw - 1) / hw;
+        if (t > (size_t)s->n)
+                t = (size_t)s->n;
+        size_t cap = rows * hw > TILE_COL_FLOATS ? rows * hw : TILE_COL_FLOATS;
+        while (t > 1 && rows * hw * t > cap)
+                t--;
+        return (int)t;
+}
+
+void rsd_conv_scratch_need(const rsd_conv_shape *s, size_t *col, size_t *tmp) {
+        size_t hw = (size_t)s->ho * s->wo;
+        int tc = pick_tile(s, false), tt = pick_tile(s, true);
+        size_t cc = col_rows(s, false) * hw * tc, ct = col_rows(s, true) * hw * tt;
+        *col = cc > ct ? cc : ct;
+        size_t c = (size_t)(s->cin > s->cout ? s->cin : s->cout);
+        size_t m = (tc > tt ? tc : tt);
+        *tmp = m > 1 ? c * hw * m : 0;
+}
+
+/* ---- im2col / col2im over (sample of the tile, channel) items ---- */
+
+typedef struct col_job {
+        const rsd_conv_shape *s;
+        int c;                  /* big-side channels */
+        float *big;             /* first sample of the tile */
+        float *col;
+        size_t ld;              /* columns of col: tile × small pixels */
+} col_job;
+
+/* The range of ow whose input column ow·stride − pad + kw is inside [0, w). */
+static void valid_range(int w, int wo, int stride, int pad, int kw, int *lo, int *hi) {
+        int a = pad - kw;       /* ow·stride >= a */
+        int l = a <= 0 ? 0 : (a + stride - 1) / stride;
+        int b = w - 1 + pad - kw;       /* ow·stride <= b */
+        int h = b < 0 ? 0 : b / stride + 1;
+        *lo = l < wo ? l : wo;
+        *hi = h < wo ? h : wo;
+        if (*hi < *lo)
+                *hi = *lo;
+}
+
+static void im2col_item(void *ctx, int item) {
+        const col_job *j = ctx;
+        const rsd_conv_shape *s = j->s;
+        int t = item / j->c, c = item % j->c, k = s->k, st = s->stride, p = s->pad;
+        size_t hw = (size_t)s->ho * s->wo;
+        const float *img = j->big + ((size_t)t * j->c + c) * s->h * s->w;
+        for (int kh = 0; kh < k; kh++)
+                for (int kw = 0; kw < k; kw++) {
+                        float *row = j->col + ((size_t)(c * k + kh) * k + kw) * j->ld + t * hw;
+                        int lo, hi;
+                        valid_range(s->w, s->wo, st, p, kw, &lo, &hi);
+                        for (int oh = 0; oh < s->ho; oh++) {
+                                float *d = row + (size_t)oh * s->wo;
+                                int ih = oh * st - p + kh;
+                                if (ih < 0 || ih >= s->h) {
+                                        memset(d, 0, sizeof(float) * s->wo);
+                                        continue;
+                                }
+                                const float *src = img + (size_t)ih * s->w;
+                                int off = kw - p;
+                                for (int ow = 0; ow < lo; ow++)
+                                        d[ow] = 0;
+                                if (st == 1)
+                                        memcpy(d + lo, src + lo + off, sizeof(float) * (hi - lo));
+                                else if (st == 2)
+                                        for (int ow = lo; ow < hi; ow++)
+                                                d[ow] = src[2 * ow + off];
+                                else
+                                        for (int ow = lo; ow < hi; ow++)
+                                                d[ow] = src[ow * st + off];
+                                for (int ow = hi; ow < s->wo; ow++)
+                                        d[ow] = 0;
+                        }
+                }
+}
+
+static void col2im_item(void *ctx, int item) {
+        const col_job *j = ctx;
+        const rsd_conv_shape *s = j->s;
+        int t = item / j->c, c = item % j->c, k = s->k, st = s->stride, p = s->pad;
+        size_t hw = (size_t)s->ho * s->wo;
+        float *img = j->big + ((size_t)t * j->c + c) * s->h * s->w;
+        for (int kh = 0; kh < k; kh++)
+                for (int kw = 0; kw < k; kw++) {
+                        const float *row = j->col + ((size_t)(c * k + kh) * k + kw) * j->ld + t * hw;
+                        int lo, hi;
+                        valid_range(s->w, s->wo, st, p, kw, &lo, &hi);
+                        for (int oh = 0; oh < s->ho; oh++) {
+                                int ih = oh * st - p + kh;
+                                if (ih < 0 || ih >= s->h)
+                                        continue;
+                                const float *d = row + (size_t)oh * s->wo;
+                                float *dst = img + (size_t)ih * s->w;
+                                int off = kw - p;
+                                if (st == 2)
+                                        for (int ow = lo; ow < hi; ow++)
+                                                dst[2 * ow + off] += d[ow];
+                                else
+                                        for (int ow = lo; ow < hi; ow++)
+                                                dst[ow * st + off] += d[ow];
+                        }
+                }
+}
+
+static void im2col(const rsd_conv_shape *s, int c, const float *big, int tile, float *col) {
+        col_job j = { s, c, (float *)big, col, (size_t)tile * s->ho * s->wo };
+        rsd_nn_parallel_for(tile * c, im2col_item, &j);
+}
+
+static void col2im(const rsd_conv_shape *s, int c, float *big, int tile, const float *col) {
+        col_job j = { s, c, big, (float *)col, (size_t)tile * s->ho * s->wo };
+        rsd_nn_parallel_for(tile * c, col2im_item, &j);
+}
+
+/* Tile layout [c][t·hw + pixel] ↔ NCHW [t][c][pixel]. */
+static void gather(const float *src, int tile, int c, size_t hw, float *dst) {
+        for (int t = 0; t < tile; t++)
+                for (int ch = 0; ch < c; ch++)
+                        memcpy(dst + (size_t)ch * tile * hw + t * hw, src + ((size_t)t * c + ch) * hw, sizeof(float) * hw);
+}
+
+static void scatter(const float *src, int tile, int c, size_t hw, float *dst, bool add) {
+        for (int t = 0; t < tile; t++)
+                for (int ch = 0; ch < c; ch++) {
+                        const float *a = src + (size_t)ch * tile * hw + t * hw;
+                        float *d = dst + ((size_t)t * c + ch) * hw;
+                        if (add)
+                                for (size_t i = 0; i < hw; i++)
+                                        d[i] += a[i];
+                        else
+                                memcpy(d, a, sizeof(float) * hw);
+                }
+}
+
+static void add_bias(float *y, int n, int c, size_t hw, const float *b) {
+        for (int i = 0; i < n; i++)
+                for (int ch = 0; ch < c; ch++) {
+                        float *d = y + ((size_t)i * c + ch) * hw, v = b[ch];
+                        for (size_t p = 0; p < hw; p++)
+                                d[p] += v;
+                }
+}
+
+static void sum_bias(const float *dy, int n, int c, size_t hw, float *db) {
+        for (int ch = 0; ch < c; ch++) {
+                double acc = 0;
+                for (int i = 0; i < n; i++) {
+                        const float *d = dy + ((size_t)i * c + ch) * hw;
+                        float part = 0;
+                        for (size_t p = 0; p < hw; p++)
+                                part += d[p];
+                        acc += part;
+                }
+                db[ch] += (float)acc;
+        }
+}
+
+/* ---- convolution ---- */
+
+void rsd_conv2d_forward(const rsd_conv_shape *s, const float *x, const float *w, const float *b, float *y,
+                        const rsd_conv_scratch *ws) {
+        size_t hw = (size_t)s->ho * s->wo, big = (size_t)s->h * s->w, rows = col_rows(s, false);
+        int tile = pick_tile(s, false);
+        for (int t0 = 0; t0 < s->n; t0 += tile) {
+                int tn = s->n - t0 < tile ? s->n - t0 : tile;
+                int ld = (int)(tn * hw);
+                im2col(s, s->cin, x + (size_t)t0 * s->cin * big, tn, ws->col);
+                float *out = tn == 1 ? y + (size_t)t0 * s->cout * hw : ws->tmp;
+                rsd_nn_gemm(false, false, s->cout, ld, (int)rows, 1.0f, w, (int)rows, ws->col, ld, 0.0f, out, ld);
+                if (tn > 1)
+                        scatter(ws->tmp, tn, s->cout, hw, y + (size_t)t0 * s->cout * hw, false);
+        }
+        if (b)
+                add_bias(y, s->n, s->cout, hw, b);
+}
+
+void rsd_conv2d_backward(const rsd_conv_shape *s, const float *x, const float *w, const float *dy, float *dx,
+                         float *dw, float *db, const rsd_conv_scratch *ws) {
+        size_t hw = (size_t)s->ho * s->wo, big = (size_t)s->h * s->w, rows = col_rows(s, false);
+        int tile = pick_tile(s, false);
+        for (int t0 = 0; t0 < s->n; t0 += tile) {
+                int tn = s->n - t0 < tile ? s->n - t0 : tile;
+                int ld = (int)(tn * hw);
+                const float *g = dy + (size_t)t0 * s->cout * hw;
+                if (tn > 1) {
+                        gather(g, tn, s->cout, hw, ws->tmp);
+                        g = ws->tmp;
+                }
+                im2col(s, s->cin, x + (size_t)t0 * s->cin * big, tn, ws->col);
+                rsd_nn_gemm(false, true, s->cout, (int)rows, ld, 1.0f, g, ld, ws->col, ld, 1.0f, dw, (int)rows);
+                if (dx) {
+                        rsd_nn_gemm(true, false, (int)rows, ld, s->cout, 1.0f, w, (int)rows, g, ld, 0.0f, ws->col, ld);
+                        col2im(s, s->cin, dx + (size_t)t0 * s->cin * big, tn, ws->col);
+                }
+        }
+        if (db)
+                sum_bias(dy, s->n, s->cout, hw, db);
+}
+
+/* ---- transposed convolution ---- */
+
+void rsd_convT_forward(const rsd_conv_shape *s, const float *x, const float *w, const float *b, float *y,
+                       const rsd_conv_scratch *ws) {
+        size_t hw = (size_t)s->ho * s->wo, big = (size_t)s->h * s->w, rows = col_rows(s, true);
+        int tile = pick_tile(s, true);
+        memset(y, 0, sizeof(float) * s->n * s->cout * big);
+        for (int t0 = 0; t0 < s->n; t0 += tile) {
+                int tn = s->n - t0 < tile ? s->n - t0 : tile;
+                int ld = (int)(tn * hw);
+                const float *in = x + (size_t)t0 * s->cin * hw;
+                if (tn > 1) {
+                        gather(in, tn, s->cin, hw, ws->tmp);
+                        in = ws->tmp;
+                }
+                rsd_nn_gemm(true, false, (int)rows, ld, s->cin, 1.0f, w, (int)rows, in, ld, 0.0f, ws->col, ld);
+                col2im(s, s->cout, y + (size_t)t0 * s->cout * big, tn, ws->col);
+        }
+        if (b)
+                add_bias(y, s->n, s->cout, big, b);
+}
+
+void rsd_convT_backward(const rsd_conv_shape *s, const float *x, const float *w, const float *dy, float *dx,
+                        float *dw, float *db, const rsd_conv_scratch *ws) {
+        size_t hw = (size_t)s->ho * s->wo, big = (size_t)s->h * s->w, rows = col_rows(s, true);
+        int tile = pick_tile(s, true);
+        for (int t0 = 0; t0 < s->n; t0 += tile) {
+                int tn = s->n - t0 < tile ? s->n - t0 : tile;
+                int ld = (int)(tn * hw);
+                im2col(s, s->cout, dy + (size_t)t0 * s->cout * big, tn, ws->col);
+                const float *in = x + (size_t)t0 * s->cin * hw;
+                if (tn > 1) {
+                        gather(in, tn, s->cin, hw, ws->tmp);
+                        in = ws->tmp;
+                }
+                rsd_nn_gemm(false, true, s->cin, (int)rows, ld, 1.0f, in, ld, ws->col, ld, 1.0f, dw, (int)rows);
+                if (dx) {
+                        if (tn == 1) {
+                                rsd_nn_gemm(false, false, s->cin, ld, (int)rows, 1.0f, w, (int)rows, ws->col, ld, 1.0f,
+                                            dx + (size_t)t0 * s->cin * hw, ld);
+                        } else {
+                                /* tmp held the gathered input, which dW has consumed. */
+                                rsd_nn_gemm(false, false, s->cin, ld, (int)rows, 1.0f, w, (int)rows, ws->col, ld, 0.0f,
+                                            ws->tmp, ld);
+                                scatter(ws->tmp, tn, s->cin, hw, dx + (size_t)t0 * s->cin * hw, true);
+                        }
+                }
+        }
+        if (db)
+                sum_bias(dy, s->n, s->cout, big, db);
+}
+
+/* ---- the oracle: direct loops, double accumulation ---- */
+
+#define X4(p, c, hh, ww, i, ch, y, xx) (p)[(((size_t)(i) * (c) + (ch)) * (hh) + (y)) * (ww) + (xx)]
+
+void rsd_conv2d_forward_naive(const rsd_conv_shape *s, const float *x, const float *w, const float *b, float *y) {
+        int k = s->k;
+        for (int i = 0; i < s->n; i++)
+                for (int co = 0; co < s->cout; co++)
+                        for (int oh = 0; oh < s->ho; oh++)
+                                for (int ow = 0; ow < s->wo; ow++) {
+                                        double acc = b ? b[co] : 0;
+                                        for (int ci = 0; ci < s->cin; ci++)
+                                                for (int kh = 0; kh < k; kh++)
+                                                        for (int kw = 0; kw < k; kw++) {
+                                                                int ih = oh * s->stride - s->pad + kh;
+                                                                int iw = ow * s->stride - s->pad + kw;
+                                                                if (ih < 0 || ih >= s->h || iw < 0 || iw >= s->w)
+                                                                        continue;
+                                                                acc += (double)X4(x, s->cin, s->h, s->w, i, ci, ih, iw) *
+                                                                       X4(w, s->cin, k, k, co, ci, kh, kw);
+                                                        }
+                                        X4(y, s->cout, s->ho, s->wo, i, co, oh, ow) = (float)acc;
+                                }
+}
+
+void rsd_conv2d_backward_naive(const rsd_conv_shape *s, const float *x, const float *w, const float *dy, float *dx,
+                               float *dw, float *db) {
+        int k = s->k;
+        for (int i = 0; i < s->n; i++)
+                for (int co = 0; co < s->cout; co++)
+                        for (int oh = 0; oh < s->ho; oh++)
+                                for (int ow = 0; ow < s->wo; ow++) {
+                                        float g = X4(dy, s->cout, s->ho, s->wo, i, co, oh, ow);
+                                        if (db)
+                                                db[co] += g;
+                                        for (int ci = 0; ci < s->cin; ci++)
+                                                for (int kh = 0; kh < k; kh++)
+                                                        for (int kw = 0; kw < k; kw++) {
+                                                                int ih = oh * s->stride - s->pad + kh;
+                                                                int iw = ow * s->stride - s->pad + kw;
+                                                                if (ih < 0 || ih >= s->h || iw < 0 || iw >= s->w)
+                                                                        continue;
+                                                                X4(dw, s->cin, k, k, co, ci, kh, kw) +=
+                                                                        g * X4(x, s->cin, s->h, s->w, i, ci, ih, iw);
+                                                                if (dx)
+                                                                        X4(dx, s->cin, s->h, s->w, i, ci, ih, iw) +=
+                                                                                g * X4(w, s->cin, k, k, co, ci, kh, kw);
+                                                        }
+                                }
+}
+
+void rsd_convT_forward_naive(const rsd_conv_shape *s, const float *x, const float *w, const float *b, float *y) {
+        int k = s->k;
+        for (int i = 0; i < s->n; i++)
+                for (int co = 0; co < s->cout; co++)
+                        for (int ih = 0; ih < s->h; ih++)
+                                for (int iw = 0; iw < s->w; iw++) {
+                                        /* Gather form: the small pixels whose kernel covers (ih, iw). */
+                                        double acc = b ? b[co] : 0;
+                                        for (int kh = 0; kh < k; kh++) {
+                                                int a = ih + s->pad - kh;
+                                                if (a < 0 || a % s->stride)
+                                                        continue;
+                                                int oh = a / s->stride;
+                                                if (oh >= s->ho)
+                                                        continue;
+                                                for (int kw = 0; kw < k; kw++) {
+                                                        int bb = iw + s->pad - kw;
+                                                        if (bb < 0 || bb % s->stride)
+                                                                continue;
+                                                        int ow = bb / s->stride;
+                                                        if (ow >= s->wo)
+                                                                continue;
+                                                        for (int ci = 0; ci < s->cin; ci++)
+                                                                acc += (double)X4(x, s->cin, s->ho, s->wo, i, ci, oh, ow) *
+                                                                       X4(w, s->cout, k, k, ci, co, kh, kw);
+                                                }
+                                        }
+                                        X4(y, s->cout, s->h, s->w, i, co, ih, iw) = (float)acc;
+                                }
+}
+
+void rsd_convT_backward_naive(const rsd_conv_shape *s, const float *x, const float *w, const float *dy, float *dx,
+                              float *dw, float *db) {
+        int k = s->k;
+        for (int i = 0; i < s->n; i++)
+                for (int ci = 0; ci < s->cin; ci++)
+                        for (int oh = 0; oh < s->ho; oh++)
+                                for (int ow = 0; ow < s->wo; ow++) {
+                                        float xv = X4(x, s->cin, s->ho, s->wo, i, ci, oh, ow);
+                                        for (int co = 0; co < s->cout; co++)
+                                                for (int kh = 0; kh < k; kh++)
+                                                        for (int kw = 0; kw < k; kw++) {
+                                                                int ih = oh * s->stride - s->pad + kh;
+                                                                int iw = ow * s->stride - s->pad + kw;
+                                                                if (ih < 0 || ih >= s->h || iw < 0 || iw >= s->w)
+                                                                        continue;
+                                                                float g = X4(dy, s->cout, s->h, s->w, i, co, ih, iw);
+                                                                X4(dw, s->cout, k, k, ci, co, kh, kw) += xv * g;
+                                                                if (dx)
+                                                                        X4(dx, s->cin, s->ho, s->wo, i, ci, oh, ow) +=
+                                                                                g * X4(w, s->cout, k, k, ci, co, kh, kw);
+                                                        }
+                                }
+        if (db)
+                for (int i = 0; i < s->n; i++)
+                        for (int co = 0; co < s->cout; co++)
+                                for (size_t p = 0; p < (size_t)s->h * s->w; p++)
+                                        db[co] += dy[((size_t)i * s->cout + co) * s->h * s->w + p];
+}

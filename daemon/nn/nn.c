@@ -1,0 +1,245 @@
+/* Threads, counted GEMM, arenas, the parallel-for pool. */
+#include <cblas.h>
+#include <errno.h>
+#include <fcntl.h>
+#include <libgen.h>
+#include <pthread.h>
+#include <stdatomic.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+#include <time.h>
+#include <unistd.h>
+
+#include "daemon/nn/nn.h"
+
+#define POOL_MAX 64
+
+static struct {
+        pthread_mutex_t lock;
+        pthread_cond_t wake, done;
+        pthread_t th[POOL_MAX];
+        int nthreads;           /* workers, not counting the caller */
+        uint64_t generation;
+        void (*fn)(void *, int);
+        void *ctx;
+        int n;
+        atomic_int next;
+        int active;             /* workers still in the current job */
+        bool stop;
+} pool = { .lock = PTHREAD_MUTEX_INITIALIZER, .wake = PTHREAD_COND_INITIALIZER,
+           .done = PTHREAD_COND_INITIALIZER };
+
+static int threads_total = 1;
+
+static struct {
+        bool on;
+        double flops, seconds;
+        int64_t calls;
+} counters;
+
+static void run_items(void (*fn)(void *, int), void *ctx, int n) {
+        for (int i; (i = atomic_fetch_add(&pool.next, 1)) < n;)
+                fn(ctx, i);
+}
+
+static void *pool_main(void *arg) {
+        uint64_t seen = 0;
+        pthread_mutex_lock(&pool.lock);
+        for (;;) {
+                while (!pool.stop && pool.generation == seen)
+                        pthread_cond_wait(&pool.wake, &pool.lock);
+                if (pool.stop)
+                        break;
+                seen = pool.generation;
+                void (*fn)(void *, int) = pool.fn;
+                void *ctx = pool.ctx;
+                int n = pool.n;
+                pthread_mutex_unlock(&pool.lock);
+                run_items(fn, ctx, n);
+                pthread_mutex_lock(&pool.lock);
+                if (--pool.active == 0)
+                        pthread_cond_signal(&pool.done);
+        }
+        pthread_mutex_unlock(&pool.lock);
+        return arg;
+}
+
+static void pool_stop(void) {
+        pthread_mutex_lock(&pool.lock);
+        pool.stop = true;
+        pthread_cond_broadcast(&pool.wake);
+        pthread_mutex_unlock(&pool.lock);
+        for (int i = 0; i < pool.nthreads; i++)
+                pthread_join(pool.th[i], NULL);
+        pool.nthreads = 0;
+        pool.stop = false;
+}
+
+static void pool_at_exit(void) {
+        pool_stop();
+}
+
+int rsd_nn_set_threads(int n) {
+        static bool registered;
+        if (n <= 0) {
+                long c = sysconf(_SC_NPROCESSORS_ONLN);
+                n = c > 0 ? (int)c : 1;
+        }
+        if (n > POOL_MAX)
+                n = POOL_MAX;
+        openblas_set_num_threads(n);
+        pool_stop();
+        threads_total = n;
+        for (int i = 0; i < n - 1; i++) {
+                if (pthread_create(&pool.th[i], NULL, pool_main, NULL) != 0)
+                        break;  /* fewer workers still work: the caller does the rest */
+                pool.nthreads++;
+        }
+        if (!registered) {
+                atexit(pool_at_exit);
+                registered = true;
+        }
+        return 0;
+}
+
+int rsd_nn_threads(void) {
+        return threads_total;
+}
+
+void rsd_nn_parallel_for(int n, void (*fn)(void *ctx, int i), void *ctx) {
+        if (n <= 0)
+                return;
+        if (n == 1 || pool.nthreads == 0) {
+                for (int i = 0; i < n; i++)
+                        fn(ctx, i);
+                return;
+        }
+        pthread_mutex_lock(&pool.lock);
+        pool.fn = fn;
+        pool.ctx = ctx;
+        pool.n = n;
+        atomic_store(&pool.next, 0);
+        pool.active = pool.nthreads;
+        pool.generation++;
+        pthread_cond_broadcast(&pool.wake);
+        pthread_mutex_unlock(&pool.lock);
+        run_items(fn, ctx, n);
+        pthread_mutex_lock(&pool.lock);
+        while (pool.active > 0)
+                pthread_cond_wait(&pool.done, &pool.lock);
+        pthread_mutex_unlock(&pool.lock);
+}
+
+void rsd_nn_counters_get(rsd_nn_counters *c) {
+        c->gemm_flops = counters.flops;
+        c->gemm_seconds = counters.seconds;
+        c->gemm_calls = counters.calls;
+}
+
+void rsd_nn_counters_reset(void) {
+        counters.flops = counters.seconds = 0;
+        counters.calls = 0;
+}
+
+void rsd_nn_counters_enable(bool on) {
+        counters.on = on;
+}
+
+static double now_sec(void) {
+        struct timespec ts;
+        clock_gettime(CLOCK_MONOTONIC, &ts);
+        return ts.tv_sec + ts.tv_nsec * 1e-9;
+}
+
+void rsd_nn_gemm(bool trans_a, bool trans_b, int m, int n, int k, float alpha, const float *a, int lda,
+                 const float *b, int ldb, float beta, float *c, int ldc) {
+        if (m <= 0 || n <= 0)
+                return;
+        double t0 = counters.on ? now_sec() : 0;
+        cblas_sgemm(CblasRowMajor, trans_a ? CblasTrans : CblasNoTrans, trans_b ? CblasTrans : CblasNoTrans,
+                    m, n, k, alpha, a, lda, b, ldb, beta, c, ldc);
+        if (counters.on) {
+                counters.seconds += now_sec() - t0;
+                counters.flops += 2.0 * m * n * k;
+                counters.calls++;
+        }
+}
+
+float *rsd_nn_arena_take(rsd_nn_arena *a, size_t n) {
+        size_t off = a->used;
+        a->used += (n + 15) & ~(size_t)15;
+        if (!a->base)
+                return NULL;
+        /* The second pass must ask for exactly what the first did. */
+        if (a->used > a->cap)
+                abort();
+        return a->base + off;
+}
+
+int rsd_nn_arena_alloc(rsd_nn_arena *a) {
+        size_t n = a->used ? a->used : 16;
+        void *p = NULL;
+        if (posix_memalign(&p, 64, n * sizeof(float)) != 0)
+                return -ENOMEM;
+        memset(p, 0, n * sizeof(float));
+        a->base = p;
+        a->cap = n;
+        a->used = 0;
+        return 0;
+}
+
+void rsd_nn_arena_free(rsd_nn_arena *a) {
+        free(a->base);
+        a->base = NULL;
+        a->used = a->cap = 0;
+}
+
+int rsd_nn_write_file_atomic(const char *path, const void *buf, size_t len) {
+        char *tmp = NULL, *dir = NULL;
+        if (asprintf(&tmp, "%s.tmp", path) < 0)
+                return -ENOMEM;
+        int r = 0;
+        int fd = open(tmp, O_WRONLY | O_CREAT | O_TRUNC | O_CLOEXEC, 0644);
+        if (fd < 0) {
+                r = -errno;
+                free(tmp);
+                return r;
+        }
+        const char *p = buf;
+        for (size_t left = len; left > 0;) {
+                ssize_t w = write(fd, p, left);
+                if (w < 0) {
+                        if (errno == EINTR)
+                                continue;
+                        r = -errno;
+                        break;
+                }
+                p += w;
+                left -= (size_t)w;
+        }
+        if (r == 0 && fsync(fd) < 0)
+                r = -errno;
+        if (close(fd) < 0 && r == 0)
+                r = -errno;
+        if (r == 0 && rename(tmp, path) < 0)
+                r = -errno;
+        if (r < 0) {
+                unlink(tmp);
+                free(tmp);
+                return r;
+        }
+        free(tmp);
+        /* The rename is durable only once the directory entry is. */
+        dir = strdup(path);
+        if (!dir)
+                return -ENOMEM;
+        int dfd = open(dirname(dir), O_RDONLY | O_DIRECTORY | O_CLOEXEC);
+        free(dir);
+        if (dfd < 0)
+                return -errno;
+        if (fsync(dfd) < 0)
+                r = -errno;
+        close(dfd);
+        return r;
+}

@@ -1,0 +1,184 @@
+#!/usr/bin/python3
+"""The conditional VAE as a daemon job (issue 5): train.start and its errors, progress with
+epochs and losses, a kill -9 mid-training and the job resuming from its checkpoint, the
+trained model listed as kind vae, scored by model.compare like a physical model (scores,
+tables, error maps), refused by fit/diagnose/add-effect, rsdctl train start; the loop keeps
+answering and a recording made during training loses no frame."""
+import sys
+
+sys.dont_write_bytecode = True
+import glob
+import json
+import os
+
+import noiseloop
+import rsdtest
+from rsdtest import INVALID_PARAMS, INVALID_STATE
+
+# A tiny network: the test is about the job, not the model's quality (tests/unit/test_vae.c
+# and test_vae_torch.c check the network itself).
+TINY = {"enc": [4, 8, 8, 16, 16], "up": [16, 8, 8], "head": 4, "z_dim": 8}
+SIZE = 32
+
+
+class VaeTrain(rsdtest.RsdTestCase):
+    def daemon(self, **kw):
+        return self.start_daemon(fps=30, extra_args=["--sim-scene-per-recording"], **kw)
+
+    def progress_until(self, c, job, pred, timeout=300):
+        msgs = c.collect_until(lambda m: m.get("method") == "job.progress" and m["params"]["job_id"] == job
+                               and pred(m["params"]) or (m.get("method") == "job.state" and m["params"]["job_id"] == job
+                                                         and m["params"]["state"] in ("done", "failed", "cancelled")),
+                               timeout)
+        last = msgs[-1]
+        self.assertEqual(last["method"], "job.progress", "the job ended first: %r" % (last["params"],))
+        return [m["params"] for m in msgs if m.get("method") == "job.progress"]
+
+    def test_train_kill_resume_compare(self):
+        d = self.daemon()
+        ids = noiseloop.record_scenes(self, d, 3, 20, label="vae")
+        c = self.client(d)
+        c.call("events.subscribe", {"topics": ["job"]})
+
+        base = {"kind": "vae", "label": "vae", "size": SIZE, "config": TINY}
+        for bad, param in [({}, "kind"), ({"kind": "gan"}, None), (dict(base, size=48), None),
+                           (dict(base, config={"enc": [0, 1, 1, 1, 1]}), None),
+                           (dict(base, config={"nope": 1}), None), (dict(base, config=[1]), None),
+                           (dict(base, name="-x"), None), (dict(base, epochs=0), "epochs"),
+                           (dict(base, scenes=[1], label="vae"), None), (dict(base, gt="best"), None),
+                           (dict(base, unknown=1), None)]:
+            self.assertCallFails(c, "train.start", bad, INVALID_PARAMS, param)
+
+        epochs = 8
+        job = c.call("train.start", dict(base, name="v", epochs=epochs, batch=8, seed=3))["job_id"]
+        # progress: epoch, batch, losses and an ETA while it trains; checkpoints per epoch
+        seen = self.progress_until(c, job, lambda p: p.get("checkpoint") and p["epoch"] >= 2)
+        batch_msgs = [p for p in seen if "batch" in p and "eta_s" in p]
+        self.assertTrue(batch_msgs, seen[-5:])
+        for p in batch_msgs:
+            self.assertGreaterEqual(p["train_loss"], 0)
+            self.assertLessEqual(p["batch"], p["batches"])
+            self.assertEqual(p["epochs"], epochs)
+        self.assertRegex(seen[-1]["stage"], r"epoch \d+/%d done: loss [0-9.]+, val [0-9.]+" % epochs)
+        self.assertGreaterEqual(seen[-1]["val_loss"], 0)
+        # the loop keeps answering while the worker trains
+        self.assertEqual(c.call("job.get", {"id": job})["state"], "running")
+        ckpt = glob.glob(os.path.join(os.path.dirname(d.db), "vae-checkpoints", "job-%d.ckpt" % job))
+        self.assertEqual(len(ckpt), 1, os.listdir(os.path.dirname(d.db)))
+        c.close()
+
+        d.kill()        # mid-training, after at least two checkpoints
+        d.start()
+        c = self.client(d)
+        c.call("events.subscribe", {"topics": ["job"]})
+        self.assertIn(c.call("job.get", {"id": job})["state"], ("queued", "running", "done"))
+        end = noiseloop.wait_job(c, job, timeout=600)
+        self.assertEqual(end["state"], "done", end)
+        res = end["result"]
+        fit = res["fit"]
+        self.assertEqual((res["model"], res["kind"], res["version"]), ("v", "vae", 1))
+        self.assertGreaterEqual(fit["resumed_from_epoch"], 2, fit)
+        self.assertLess(fit["resumed_from_epoch"], epochs)
+        self.assertEqual(fit["epochs"], epochs)
+        self.assertEqual(fit["stopped"], "max_epochs")
+        self.assertEqual(fit["train_frames"] + fit["val_frames"], 60)
+        self.assertEqual(sorted(fit["train_scenes"] + fit["val_scenes"]), sorted(ids))
+        self.assertEqual(fit["config"]["size"], SIZE)
+        self.assertEqual(fit["config"]["enc"], TINY["enc"])
+        self.assertFalse(os.path.exists(ckpt[0]), "the checkpoint is removed once the model is stored")
+
+        # the losses fell over the run (the history spans both processes)
+        m = c.call("model.get", {"name": "v"})
+        self.assertEqual((m["kind"], m["version"], m["change"], m["fitted"]), ("vae", 1, "train", True))
+        hist = m["fit"]["history"]
+        self.assertEqual([h["epoch"] for h in hist], list(range(1, epochs + 1)))
+        self.assertLess(hist[-1]["train"]["total"], hist[0]["train"]["total"], hist)
+        self.assertLess(min(h["val"]["total"] for h in hist[1:]), hist[0]["val"]["total"], hist)
+        self.assertEqual(fit["best_val_loss"], min(h["val"]["total"] for h in hist))
+        # held-out scores were computed at the end, as for a physical fit
+        s = res["scores"]
+        self.assertGreater(s["score"], 0)
+        self.assertTrue(0 <= s["pred_dropout"] <= 1, s)
+        self.assertEqual(m["scores"]["score"], s["score"])
+
+        models = {e["name"]: e for e in c.call("model.list", {})["models"]}
+        self.assertEqual(models["v"]["kind"], "vae")
+        self.assertEqual(models["v"]["score"], s["score"])
+
+        # compare scores it like any generator: the same metrics, strata and error maps
+        cmp = noiseloop.run_job(self, c, "model.compare", {"name": "v", "scenes": ids, "samples": 8})
+        self.assertEqual(len(cmp["per_scene"]), 3)
+        self.assertEqual(len(cmp["maps"]), 6)
+        for key in ("score", "logloss", "brier", "ece", "nll", "z_std", "obs_dropout", "pred_dropout"):
+            self.assertIn(key, cmp["scores"])
+        full = c.call_with_attachments("model.result", {"name": "v", "kind": "comparison", "maps": True})
+        self.assertEqual(full[0]["version"], 1)
+        self.assertTrue(full[0]["result"]["tables"], "stratified tables")
+        self.assertEqual(len(full[1]), 6)
+        for meta, data in full[1]:
+            self.assertEqual(data[:8], b"\x89PNG\r\n\x1a\n")
+        # a physical model and the VAE, side by side on the same scenes
+        c.call("model.create", {"name": "p"})
+        noiseloop.run_job(self, c, "model.fit", {"name": "p", "scenes": ids, "max_pixels": 4000, "samples": 8})
+        pc = noiseloop.run_job(self, c, "model.compare", {"name": "p", "scenes": ids, "samples": 8})
+        self.assertEqual(set(pc["scores"]), set(cmp["scores"]))
+
+        # what a VAE is not
+        self.assertCallFails(c, "model.fit", {"name": "v"}, INVALID_STATE)
+        self.assertCallFails(c, "model.diagnose", {"name": "v"}, INVALID_STATE)
+        self.assertCallFails(c, "model.add_effect", {"name": "v", "effect": "range_limit"}, INVALID_STATE)
+        self.assertCallFails(c, "train.start", dict(base, name="v"), INVALID_STATE)
+
+        out = d.rsdctl("model", "list")
+        self.assertCtl(out)
+        self.assertRegex(out.stdout, r"(?m)^v\s+vae\s+D435")
+        out = d.rsdctl("model", "show", "v")
+        self.assertCtl(out)
+        self.assertIn("vae (a learned generator)", out.stdout)
+        c.call("model.delete", {"name": "v"})
+        self.assertEqual(rsdtest.db_query(d.db, "SELECT count(*) AS n FROM vae_weights"), [{"n": 0}])
+
+    def test_rsdctl_train_and_recording_during_training(self):
+        d = self.daemon()
+        noiseloop.record_scenes(self, d, 2, 20, label="r")
+        c = self.client(d)
+        c.call("events.subscribe", {"topics": ["job"]})
+        out = d.rsdctl("train", "start", "--label", "r")
+        self.assertEqual(out.rc, 3, out)   # usage
+        self.assertIn("--kind", out.stderr)
+        out = d.rsdctl("train", "start", "--kind", "vae", "--size", "40")
+        self.assertEqual(out.rc, 3, out)   # usage
+        out = d.rsdctl("train", "start", "--kind", "vae", "--config", "{nope")
+        self.assertEqual(out.rc, 3, out)   # usage
+
+        # a long job; a recording made meanwhile keeps every frame (training waits)
+        job = c.call("train.start", {"kind": "vae", "label": "r", "size": SIZE, "config": TINY, "epochs": 1000,
+                                     "name": "long"})["job_id"]
+        self.progress_until(c, job, lambda p: p.get("batch", 0) >= 1)
+        sid, state, _, _ = self.record(d, frames=30, label="during")
+        scene = c.call("scene.get", {"id": sid})
+        self.assertEqual(scene["state"], "complete")
+        self.assertEqual(scene["frames_dropped"], 0, scene)
+        self.assertEqual(scene["frames_stored"], 30, scene)
+        self.assertIn(c.call("job.get", {"id": job})["state"], ("running",))
+        self.assertCtl(d.rsdctl("job", "cancel", str(job)))
+        end = noiseloop.wait_job(c, job)
+        self.assertEqual(end["state"], "cancelled", end)
+        self.assertEqual(glob.glob(os.path.join(os.path.dirname(d.db), "vae-checkpoints", "*")), [])
+        self.assertCallFails(c, "model.get", {"name": "long"}, rsdtest.NOT_FOUND)
+
+        out = d.rsdctl("train", "start", "--kind", "vae", "--label", "r", "--size", str(SIZE), "--epochs", "2",
+                       "--config", json.dumps(TINY), "--name", "w", "--no-progress", "--samples", "4")
+        self.assertCtl(out)
+        self.assertRegex(out.stdout, r"Model w \(kind vae, D435\) version 1")
+        self.assertIn("Held-out scores", out.stdout)
+        out = d.rsdctl("--json", "model", "show", "w")
+        self.assertCtl(out)
+        self.assertEqual(json.loads(out.stdout)["kind"], "vae")
+        out = d.rsdctl("job", "list")
+        self.assertCtl(out)
+        self.assertIn("vae_train", out.stdout)
+
+
+if __name__ == "__main__":
+    rsdtest.main()
