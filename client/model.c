@@ -513,6 +513,97 @@ int verb_model_fit(_unused_ int argc, char **argv) {
         return run_model_job("model fit", "model.fit", "Fitting", argv[0], p, show_fit);
 }
 
+/* ---- export ---- */
+
+/* The weights of a VAE into a safetensors file (loads in PyTorch: load_state_dict of
+ * scripts/torch/rsd_vae.py's module), fetched in chunks, written to OUT.tmp and renamed. */
+int verb_model_export(_unused_ int argc, char **argv) {
+        const char *out = argv[1];
+        rpc_client *c = NULL;
+        int r = connect_daemon(&c, false);
+        if (r != EXIT_OK)
+                return r;
+        char *tmp = NULL;
+        FILE *f = NULL;
+        uint64_t offset = 0, total = 0;
+        cJSON *info = NULL;
+        if (asprintf(&tmp, "%s.tmp", out) < 0 || !(f = fopen(tmp, "wb"))) {
+                char *e = str_escape(out);
+                fprintf(stderr, "rsdctl: cannot write %s: %s\n", e ? e : "", strerror(errno));
+                free(e);
+                free(tmp);
+                rpc_client_free(c);
+                return EXIT_DAEMON;
+        }
+        for (;;) {
+                cJSON *p = name_params(argv[0]);
+                rpc_msg *m = NULL;
+                if (!p) {
+                        r = oom();
+                        break;
+                }
+                cJSON_AddNumberToObject(p, "offset", (double)offset);
+                r = rpc_call(c, "model.weights", p, &m);
+                if (r != 0) {
+                        r = call_failed(c, r);
+                        break;
+                }
+                total = (uint64_t)json_int(m->result, "total_bytes", 0);
+                uint64_t n = (uint64_t)json_int(m->result, "bytes", 0);
+                if (!info)
+                        info = cJSON_Duplicate(m->result, 1);
+                if (n > 0 && (m->n_atts != 1 || m->atts[0].nbytes != n)) {
+                        fprintf(stderr, "rsdctl: protocol error: model.weights sent no chunk of %" PRIu64 " bytes\n", n);
+                        rpc_msg_free(m);
+                        r = EXIT_CONNECT;
+                        break;
+                }
+                if (n > 0 && fwrite(m->atts[0].data, 1, n, f) != n) {
+                        fprintf(stderr, "rsdctl: cannot write %s: %s\n", tmp, strerror(errno));
+                        rpc_msg_free(m);
+                        r = EXIT_DAEMON;
+                        break;
+                }
+                rpc_msg_free(m);
+                offset += n;
+                if (n == 0 || offset >= total) {
+                        r = EXIT_OK;
+                        break;
+                }
+        }
+        if (fflush(f) != 0 || fsync(fileno(f)) != 0) {
+                if (r == EXIT_OK) {
+                        fprintf(stderr, "rsdctl: cannot write %s: %s\n", tmp, strerror(errno));
+                        r = EXIT_DAEMON;
+                }
+        }
+        fclose(f);
+        if (r == EXIT_OK && offset != total) {
+                fprintf(stderr, "rsdctl: the weights ended after %" PRIu64 " of %" PRIu64 " bytes\n", offset, total);
+                r = EXIT_CONNECT;
+        }
+        if (r == EXIT_OK && rename(tmp, out) < 0) {
+                fprintf(stderr, "rsdctl: cannot rename %s: %s\n", tmp, strerror(errno));
+                r = EXIT_DAEMON;
+        }
+        if (r != EXIT_OK)
+                unlink(tmp);
+        else if (arg_json) {
+                cJSON_DeleteItemFromObject(info, "offset");
+                cJSON_DeleteItemFromObject(info, "bytes");
+                cJSON_AddStringToObject(info, "path", out);
+                print_json(info);
+        } else {
+                printf("Wrote %s: %s version %" PRId64 ", %" PRIu64 " bytes of safetensors (load_state_dict of "
+                       "scripts/torch/rsd_vae.py's RsdVAE).\n", out, json_str(info, "name"), json_int(info, "version", 0),
+                       total);
+        }
+        cJSON_Delete(info);
+        free(tmp);
+        rpc_client_free(c);
+        return r;
+}
+
 /* ---- train start ---- */
 
 static void show_train(const cJSON *res) {

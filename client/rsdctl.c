@@ -796,6 +796,16 @@ static const verb verbs[] = {
                         "of the newest comparison.\n",
         },
         {
+                .name = "model export", .run = verb_model_export, .min_args = 2, .max_args = 2,
+                .args = "NAME[@VERSION] OUT.safetensors",
+                .summary = "Write a VAE's weights to a safetensors file",
+                .description =
+                        "Writes the weights of a trained VAE (kind vae; NAME@1 for a version) as a\n"
+                        "safetensors file with the network's settings in its metadata. It loads in PyTorch\n"
+                        "into the module of scripts/torch/rsd_vae.py (load_state_dict, strict), and in C\n"
+                        "with rsd_vae_load (daemon/vae/vae.h). Format: daemon/vae/FORMAT.md.\n",
+        },
+        {
                 .name = "train start", .run = verb_train_start, .min_args = 0, .max_args = 0, .args = "",
                 .summary = "Train a learned noise generator (a VAE) as a background job",
                 .description =

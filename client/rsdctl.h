@@ -112,6 +112,7 @@ int verb_model_compare(int argc, char **argv);
 int verb_model_diagnose(int argc, char **argv);
 int verb_model_report(int argc, char **argv);
 int verb_train_start(int argc, char **argv);
+int verb_model_export(int argc, char **argv);
 
 /* Connects and, unless --no-wait, subscribes to job events with Ctrl-C trapped to cancel. */
 int connect_for_job(rpc_client **ret);

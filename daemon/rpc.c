@@ -1004,6 +1004,7 @@ static const rsd_method methods[] = {
         {"model.compare",    rsd_rpc_model_compare, {"name", "version", "scenes", "label", "samples", "gt"}},
         {"model.diagnose",   rsd_rpc_model_diagnose, {"name", "version", "candidates", "max_pixels", "gt"}},
         {"model.result",     rsd_rpc_model_result,  {"name", "kind", "version", "maps"}},
+        {"model.weights",    rsd_rpc_model_weights, {"name", "version", "offset", "max_bytes"}},
         {"train.start",      rsd_rpc_train_start,   {"kind", "name", "scenes", "label", "val_scenes", "size", "epochs",
                                                      "patience", "batch", "seed", "samples", "val_frames", "threads",
                                                      "gt", "config"}},

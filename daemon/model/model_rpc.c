@@ -483,3 +483,61 @@ int rsd_rpc_model_result(rsd_daemon *d, rsd_client *c, const cJSON *params, rsd_
         }
         return 0;
 }
+
+/* A VAE's weights, in chunks (a full-size model is larger than a client's output queue). */
+#define WEIGHTS_CHUNK_MAX (16u << 20)
+
+int rsd_rpc_model_weights(rsd_daemon *d, rsd_client *c, const cJSON *params, rsd_reply *r) {
+        const char *name;
+        int64_t version, offset, max_bytes;
+        rsd_model_version v;
+        (void)c;
+        if (get_name(r, params, &name) < 0 ||
+            rsd_rpc_param_int(r, params, "version", false, 0, 1, 1000000, &version) < 0 ||
+            rsd_rpc_param_int(r, params, "offset", false, 0, 0, INT64_MAX, &offset) < 0 ||
+            rsd_rpc_param_int(r, params, "max_bytes", false, WEIGHTS_CHUNK_MAX, 1, WEIGHTS_CHUNK_MAX, &max_bytes) < 0)
+                return r->error_code;
+        int k = rsd_model_version_load(d->store, name, (int)version, &v);
+        if (k < 0)
+                return model_error(d, r, k, name, (int)version);
+        if (strcmp(v.kind, "vae") != 0) {
+                rsd_model_version_done(&v);
+                return rsd_reply_error(r, RSD_RPC_INVALID_STATE, "model \"%s\" is a physical model: it has no "
+                                       "weights (model.get lists its parameters)", name);
+        }
+        void *buf = malloc((size_t)max_bytes);
+        size_t n = 0;
+        uint64_t total = 0;
+        char *config = NULL;
+        if (!buf) {
+                rsd_model_version_done(&v);
+                return rsd_reply_error(r, RSD_RPC_INTERNAL_ERROR, "out of memory");
+        }
+        k = rsd_model_vae_weights_read(d->store, v.model_id, v.version, (uint64_t)offset, (size_t)max_bytes, buf, &n,
+                                       &total, &config);
+        if (k < 0) {
+                free(buf);
+                rsd_model_version_done(&v);
+                return k == -ENOENT ? rsd_reply_error(r, RSD_RPC_NOT_FOUND, "model \"%s\" has no stored weights", name)
+                                    : rsd_rpc_storage_error(d, r, k, "cannot read the weights");
+        }
+        r->result = cJSON_CreateObject();
+        cJSON_AddStringToObject(r->result, "name", v.name);
+        cJSON_AddNumberToObject(r->result, "version", v.version);
+        cJSON_AddStringToObject(r->result, "format", "safetensors");
+        cJSON_AddItemToObject(r->result, "config", cJSON_Parse(config ? config : "null"));
+        cJSON_AddNumberToObject(r->result, "total_bytes", (double)total);
+        cJSON_AddNumberToObject(r->result, "offset", (double)offset);
+        cJSON_AddNumberToObject(r->result, "bytes", (double)n);
+        free(config);
+        int64_t shape = (int64_t)n;
+        char an[96];
+        snprintf(an, sizeof(an), "%s-v%d.safetensors", v.name, v.version);
+        rsd_model_version_done(&v);
+        if (n == 0) {
+                free(buf);
+                return 0;
+        }
+        return rsd_reply_attach(r, an, "|u1", "safetensors", 1, &shape, buf, n) < 0
+                       ? rsd_reply_error(r, RSD_RPC_INTERNAL_ERROR, "out of memory") : 0;
+}

@@ -18,3 +18,4 @@ int rsd_rpc_model_fit(rsd_daemon *d, rsd_client *c, const cJSON *params, rsd_rep
 int rsd_rpc_model_compare(rsd_daemon *d, rsd_client *c, const cJSON *params, rsd_reply *r);
 int rsd_rpc_model_diagnose(rsd_daemon *d, rsd_client *c, const cJSON *params, rsd_reply *r);
 int rsd_rpc_model_result(rsd_daemon *d, rsd_client *c, const cJSON *params, rsd_reply *r);
+int rsd_rpc_model_weights(rsd_daemon *d, rsd_client *c, const cJSON *params, rsd_reply *r);

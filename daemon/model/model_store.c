@@ -285,6 +285,47 @@ int rsd_model_vae_weights(rsd_store *s, int64_t model_id, int version, uint8_t *
         return k;
 }
 
+int rsd_model_vae_weights_read(rsd_store *s, int64_t model_id, int version, uint64_t offset, size_t len, void *buf,
+                               size_t *ret_n, uint64_t *ret_total, char **ret_config) {
+        sqlite3_stmt *st;
+        int rc = sqlite3_prepare_v2(rsd_store_db(s), "SELECT rowid, length(weights), config FROM vae_weights WHERE "
+                                    "model_id = ?1 AND version = ?2", -1, &st, NULL);
+        if (rc != SQLITE_OK)
+                return rsd_store_fail(s, rc);
+        sqlite3_bind_int64(st, 1, model_id);
+        sqlite3_bind_int(st, 2, version);
+        rc = sqlite3_step(st);
+        if (rc != SQLITE_ROW) {
+                sqlite3_finalize(st);
+                return rc == SQLITE_DONE ? -ENOENT : rsd_store_fail(s, rc);
+        }
+        int64_t rowid = sqlite3_column_int64(st, 0);
+        uint64_t total = (uint64_t)sqlite3_column_int64(st, 1);
+        char *config = ret_config ? strdup((const char *)sqlite3_column_text(st, 2)) : NULL;
+        sqlite3_finalize(st);
+        if (ret_config && !config)
+                return -ENOMEM;
+        size_t n = offset >= total ? 0 : (size_t)(total - offset < len ? total - offset : len);
+        if (n > 0) {
+                /* incremental I/O: a chunk of a large blob without reading all of it */
+                sqlite3_blob *b;
+                rc = sqlite3_blob_open(rsd_store_db(s), "main", "vae_weights", "weights", rowid, 0, &b);
+                if (rc == SQLITE_OK) {
+                        rc = sqlite3_blob_read(b, buf, (int)n, (int)offset);
+                        sqlite3_blob_close(b);
+                }
+                if (rc != SQLITE_OK) {
+                        free(config);
+                        return rsd_store_fail(s, rc);
+                }
+        }
+        *ret_n = n;
+        *ret_total = total;
+        if (ret_config)
+                *ret_config = config;
+        return 0;
+}
+
 int rsd_model_version_set_scores(rsd_store *s, int64_t model_id, int version, const cJSON *scores) {
         sqlite3_stmt *st;
         int rc = sqlite3_prepare_v2(rsd_store_db(s), "UPDATE noise_model_versions SET scores = ?3 WHERE model_id = ?1 "

@@ -54,6 +54,10 @@ int rsd_model_vae_create(rsd_store *s, const char *name, rsd_noise_camera_kind c
                          const cJSON *scores, const char *config_json, const uint8_t *weights, size_t len);
 /* The weights of a VAE version; *ret malloc'd. -ENOENT. */
 int rsd_model_vae_weights(rsd_store *s, int64_t model_id, int version, uint8_t **ret, size_t *ret_len);
+/* Up to len bytes of a VAE version's weights from offset into buf; *ret_n the bytes read,
+ * *ret_total the blob's size. -ENOENT. */
+int rsd_model_vae_weights_read(rsd_store *s, int64_t model_id, int version, uint64_t offset, size_t len, void *buf,
+                               size_t *ret_n, uint64_t *ret_total, char **ret_config);
 /* Sets a version's held-out scores. */
 int rsd_model_version_set_scores(rsd_store *s, int64_t model_id, int version, const cJSON *scores);
 

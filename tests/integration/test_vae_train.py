@@ -129,12 +129,55 @@ class VaeTrain(rsdtest.RsdTestCase):
         self.assertCallFails(c, "model.add_effect", {"name": "v", "effect": "range_limit"}, INVALID_STATE)
         self.assertCallFails(c, "train.start", dict(base, name="v"), INVALID_STATE)
 
+        # the weights leave as a safetensors file, in chunks (as a full-size model needs)
+        w1 = c.call_with_attachments("model.weights", {"name": "v", "max_bytes": 1000})
+        self.assertEqual((w1[0]["offset"], w1[0]["bytes"], w1[0]["format"]), (0, 1000, "safetensors"))
+        self.assertEqual(len(w1[1][0][1]), 1000)
+        total = w1[0]["total_bytes"]
+        self.assertGreater(total, 1000)
+        self.assertCallFails(c, "model.weights", {"name": "p"}, INVALID_STATE)
+        path = os.path.join(d.dir, "v.safetensors")
+        self.assertCtl(d.rsdctl("model", "export", "v", path))
+        with open(path, "rb") as f:
+            blob = f.read()
+        self.assertEqual(len(blob), total)
+        self.assertEqual(blob[:1000], w1[1][0][1])
+        n = int.from_bytes(blob[:8], "little")
+        header = json.loads(blob[8:8 + n])
+        meta = header.pop("__metadata__")
+        self.assertEqual(meta["format"], "rsd-vae/1")
+        self.assertEqual(json.loads(meta["config"])["enc"], TINY["enc"])
+        for name in ("enc.0.conv.weight", "enc_mu.weight", "enc_logvar.bias", "zup.bn.running_var",
+                     "cond.4.bn.weight", "up.2.conv.weight", "res.1.conv.bias", "drop.0.bn.num_batches_tracked"):
+            self.assertIn(name, header)
+        self.assertEqual(header["enc.0.conv.weight"]["shape"], [TINY["enc"][0], 2, 8, 8])
+        self.assertEqual(header["up.0.conv.weight"]["shape"], [2 * TINY["enc"][4], TINY["up"][0], 8, 8])
+        self.assertFalse(any(k.startswith("adam.") for k in header), "an export has no optimizer state")
+        self.assertEqual(max(t["data_offsets"][1] for t in header.values()), total - 8 - n)
+        try:        # with Debian's python3-torch (scripts/bench/vae installs it): a strict load
+            sys.path.insert(0, os.path.join(rsdtest.SOURCE_DIR, "scripts", "torch"))
+            import rsd_vae
+        except ImportError:
+            rsd_vae = None
+        if rsd_vae:
+            m_t, meta_t = rsd_vae.load_model(path)
+            self.assertEqual(meta_t["format"], "rsd-vae/1")
+        out = d.rsdctl("model", "export", "p", path + ".p")
+        self.assertEqual(out.rc, 1, out)
+        self.assertFalse(os.path.exists(path + ".p") or os.path.exists(path + ".p.tmp"))
+
         out = d.rsdctl("model", "list")
         self.assertCtl(out)
         self.assertRegex(out.stdout, r"(?m)^v\s+vae\s+D435")
         out = d.rsdctl("model", "show", "v")
         self.assertCtl(out)
         self.assertIn("vae (a learned generator)", out.stdout)
+        report = os.path.join(d.dir, "v.html")
+        self.assertCtl(d.rsdctl("model", "report", "v", report))
+        with open(report, encoding="utf-8") as f:
+            html = f.read()
+        self.assertIn("data:image/png;base64,", html)   # its error maps
+        self.assertIn("vae", html)
         c.call("model.delete", {"name": "v"})
         self.assertEqual(rsdtest.db_query(d.db, "SELECT count(*) AS n FROM vae_weights"), [{"n": 0}])
 
