@@ -324,8 +324,7 @@ int rsd_rpc_model_history(rsd_daemon *d, rsd_client *c, const cJSON *params, rsd
         return k < 0 ? model_error(d, r, k, name, 0) : 0;
 }
 
-/* Copies an optional array of positive integers. */
-static int copy_ids(rsd_reply *r, const cJSON *params, const char *key, cJSON *to) {
+int rsd_rpc_copy_scene_ids(rsd_reply *r, const cJSON *params, const char *key, cJSON *to) {
         const cJSON *v = cJSON_GetObjectItemCaseSensitive(params, key), *e;
         if (!v || cJSON_IsNull(v))
                 return 0;
@@ -394,7 +393,7 @@ static int submit_model_job(rsd_daemon *d, const cJSON *params, rsd_reply *r, co
                 cJSON_AddNumberToObject(p, "max_pixels", (double)max_pixels);
         if (samples)
                 cJSON_AddNumberToObject(p, "samples", (double)samples);
-        if (copy_ids(r, params, "scenes", p) < 0 || copy_ids(r, params, "val_scenes", p) < 0) {
+        if (rsd_rpc_copy_scene_ids(r, params, "scenes", p) < 0 || rsd_rpc_copy_scene_ids(r, params, "val_scenes", p) < 0) {
                 cJSON_Delete(p);
                 return r->error_code;
         }

@@ -19,3 +19,5 @@ int rsd_rpc_model_compare(rsd_daemon *d, rsd_client *c, const cJSON *params, rsd
 int rsd_rpc_model_diagnose(rsd_daemon *d, rsd_client *c, const cJSON *params, rsd_reply *r);
 int rsd_rpc_model_result(rsd_daemon *d, rsd_client *c, const cJSON *params, rsd_reply *r);
 int rsd_rpc_model_weights(rsd_daemon *d, rsd_client *c, const cJSON *params, rsd_reply *r);
+/* Copies params[key], an optional non-empty array of scene ids, into to (an error reply otherwise). */
+int rsd_rpc_copy_scene_ids(rsd_reply *r, const cJSON *params, const char *key, cJSON *to);

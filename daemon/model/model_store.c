@@ -81,11 +81,32 @@ int rsd_model_version_add(rsd_store *s, int64_t model_id, int parent, const char
         return r;
 }
 
+/* The model row, in the caller's transaction. -EEXIST: the name is taken. */
+static int model_insert(rsd_store *s, const char *name, rsd_noise_camera_kind cam, const char *kind, int64_t *ret_id) {
+        char now[40];
+        sqlite3_stmt *st;
+        now_iso(now, sizeof(now));
+        int rc = sqlite3_prepare_v2(rsd_store_db(s), "INSERT INTO noise_models (name, camera, created_at, kind) "
+                                    "VALUES (?1, ?2, ?3, ?4)", -1, &st, NULL);
+        if (rc == SQLITE_OK) {
+                sqlite3_bind_text(st, 1, name, -1, SQLITE_TRANSIENT);
+                sqlite3_bind_text(st, 2, rsd_noise_camera_kind_name(cam), -1, SQLITE_STATIC);
+                sqlite3_bind_text(st, 3, now, -1, SQLITE_TRANSIENT);
+                sqlite3_bind_text(st, 4, kind, -1, SQLITE_STATIC);
+                rc = sqlite3_step(st);
+                sqlite3_finalize(st);
+        }
+        if (rc == SQLITE_CONSTRAINT)
+                return -EEXIST;
+        if (rc != SQLITE_DONE)
+                return rsd_store_fail(s, rc);
+        *ret_id = sqlite3_last_insert_rowid(rsd_store_db(s));
+        return 0;
+}
+
 int rsd_model_create(rsd_store *s, const char *name, rsd_noise_camera_kind cam, const char *effects,
                      const cJSON *overrides) {
         rsd_noise_model *m;
-        char now[40];
-        sqlite3_stmt *st;
         const cJSON *o;
         int k = rsd_noise_model_new_from_list(cam, effects, &m);
         if (k < 0)
@@ -115,26 +136,13 @@ int rsd_model_create(rsd_store *s, const char *name, rsd_noise_camera_kind cam, 
                 strcat(list, rsd_noise_model_effect(m, i)->id);
         }
         rsd_noise_model_free(m);
-        now_iso(now, sizeof(now));
         k = rsd_store_begin(s);
         if (k < 0)
                 goto out;
-        int rc = sqlite3_prepare_v2(rsd_store_db(s), "INSERT INTO noise_models (name, camera, created_at) "
-                                    "VALUES (?1, ?2, ?3)", -1, &st, NULL);
-        if (rc == SQLITE_OK) {
-                sqlite3_bind_text(st, 1, name, -1, SQLITE_TRANSIENT);
-                sqlite3_bind_text(st, 2, rsd_noise_camera_kind_name(cam), -1, SQLITE_STATIC);
-                sqlite3_bind_text(st, 3, now, -1, SQLITE_TRANSIENT);
-                rc = sqlite3_step(st);
-                sqlite3_finalize(st);
-        }
-        if (rc == SQLITE_CONSTRAINT)
-                k = -EEXIST;
-        else if (rc != SQLITE_DONE)
-                k = rsd_store_fail(s, rc);
+        int64_t model_id = 0;
+        k = model_insert(s, name, cam, "physical", &model_id);
         if (k == 0)
-                k = rsd_model_version_add(s, sqlite3_last_insert_rowid(rsd_store_db(s)), 0, "create", list, params,
-                                          false, NULL, NULL, NULL);
+                k = rsd_model_version_add(s, model_id, 0, "create", list, params, false, NULL, NULL, NULL);
         if (k == 0)
                 k = rsd_store_commit(s);
         if (k < 0)
@@ -215,26 +223,12 @@ int rsd_model_delete(rsd_store *s, const char *name) {
 
 int rsd_model_vae_create(rsd_store *s, const char *name, rsd_noise_camera_kind cam, const cJSON *fit,
                          const cJSON *scores, const char *config_json, const uint8_t *weights, size_t len) {
-        char now[40];
         sqlite3_stmt *st;
-        now_iso(now, sizeof(now));
-        int k = rsd_store_begin(s);
+        int rc, k = rsd_store_begin(s);
         if (k < 0)
                 return k;
-        int rc = sqlite3_prepare_v2(rsd_store_db(s), "INSERT INTO noise_models (name, camera, created_at, kind) "
-                                    "VALUES (?1, ?2, ?3, 'vae')", -1, &st, NULL);
-        if (rc == SQLITE_OK) {
-                sqlite3_bind_text(st, 1, name, -1, SQLITE_TRANSIENT);
-                sqlite3_bind_text(st, 2, rsd_noise_camera_kind_name(cam), -1, SQLITE_STATIC);
-                sqlite3_bind_text(st, 3, now, -1, SQLITE_TRANSIENT);
-                rc = sqlite3_step(st);
-                sqlite3_finalize(st);
-        }
-        if (rc == SQLITE_CONSTRAINT)
-                k = -EEXIST;
-        else if (rc != SQLITE_DONE)
-                k = rsd_store_fail(s, rc);
-        int64_t model_id = sqlite3_last_insert_rowid(rsd_store_db(s));
+        int64_t model_id = 0;
+        k = model_insert(s, name, cam, "vae", &model_id);
         cJSON *no_params = cJSON_CreateArray();
         if (k == 0)
                 k = rsd_model_version_add(s, model_id, 0, "train", "", no_params, true, fit, scores, NULL);

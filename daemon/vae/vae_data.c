@@ -43,6 +43,20 @@ out:
         return k;
 }
 
+void rsd_vae_normal_fill(float *out, size_t n, uint64_t seed) {
+        uint64_t s = seed;
+        for (size_t i = 0; i < n; i += 2) {
+                s = rsd_hash64(s + 0x9e3779b97f4a7c15ull);
+                double u1 = ((s >> 11) + 1.0) * (1.0 / 9007199254740994.0);   /* (0, 1]: log is finite */
+                s = rsd_hash64(s + 0x9e3779b97f4a7c15ull);
+                double u2 = (s >> 11) * (1.0 / 9007199254740992.0);
+                double r = sqrt(-2.0 * log(u1));
+                out[i] = (float)(r * cos(2 * M_PI * u2));
+                if (i + 1 < n)
+                        out[i + 1] = (float)(r * sin(2 * M_PI * u2));
+        }
+}
+
 void rsd_vae_dataset_init(rsd_vae_dataset *d, int size, size_t budget) {
         memset(d, 0, sizeof(*d));
         d->size = size;

@@ -42,6 +42,10 @@ int rsd_vae_condition(int size, const float *gt_m, const uint8_t *rgb, int w, in
 int rsd_vae_target(int size, const uint16_t *z16, double depth_scale, const float *gt_m, int w, int h,
                    float *residual, uint8_t *dropout, float *scratch_f, uint8_t *scratch_u8);
 
+/* n standard normal draws (Box–Muller on splitmix64) from seed: the ε and z of training and
+ * generation, reproducible from the seed alone. */
+void rsd_vae_normal_fill(float *out, size_t n, uint64_t seed);
+
 void rsd_vae_dataset_init(rsd_vae_dataset *d, int size, size_t budget);
 void rsd_vae_dataset_done(rsd_vae_dataset *d);
 /* Reads a loaded scene's kept frames (decoded on two threads) and prepares them. cancelled

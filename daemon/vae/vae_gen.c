@@ -107,19 +107,9 @@ int rsd_vae_median_filter(const float *src, float *dst, int w, int h, int k) {
         return 0;
 }
 
-/* z for frame j: standard normal draws from hash(seed, j) by Box–Muller. */
+/* z for frame j: from hash(seed, j), so a frame does not depend on the batching */
 static void draw_z(float *z, int dim, uint64_t seed, int j) {
-        uint64_t s = rsd_hash64(seed ^ rsd_hash64((uint64_t)j + 1));
-        for (int i = 0; i < dim; i += 2) {
-                s = rsd_hash64(s + 0x9e3779b97f4a7c15ull);
-                double u1 = ((s >> 11) + 1.0) * (1.0 / 9007199254740994.0);
-                s = rsd_hash64(s + 0x9e3779b97f4a7c15ull);
-                double u2 = (s >> 11) * (1.0 / 9007199254740992.0);
-                double rad = sqrt(-2.0 * log(u1));
-                z[i] = (float)(rad * cos(2 * M_PI * u2));
-                if (i + 1 < dim)
-                        z[i + 1] = (float)(rad * sin(2 * M_PI * u2));
-        }
+        rsd_vae_normal_fill(z, (size_t)dim, rsd_hash64(seed ^ rsd_hash64((uint64_t)j + 1)));
 }
 
 int rsd_vae_gen_frames(rsd_vae_gen *g, const float *gt_m, const uint8_t *rgb, int w, int h, int n, uint64_t seed,

@@ -4,24 +4,10 @@
 #include <string.h>
 
 #include "daemon/jobs/jobs.h"
+#include "daemon/model/model_rpc.h"
 #include "daemon/model/model_store.h"
 #include "daemon/vae/vae_train.h"
 #include "proto/errors.h"
-
-static int copy_ids(rsd_reply *r, const cJSON *params, const char *key, cJSON *to) {
-        const cJSON *v = cJSON_GetObjectItemCaseSensitive(params, key), *e;
-        if (!v || cJSON_IsNull(v))
-                return 0;
-        if (!cJSON_IsArray(v) || cJSON_GetArraySize(v) == 0)
-                return rsd_reply_error(r, RSD_RPC_INVALID_PARAMS, "parameter \"%s\" must be a non-empty array of "
-                                       "scene ids", key);
-        cJSON_ArrayForEach(e, v)
-                if (!cJSON_IsNumber(e) || e->valuedouble < 1 || e->valuedouble != (double)(int64_t)e->valuedouble)
-                        return rsd_reply_error(r, RSD_RPC_INVALID_PARAMS, "parameter \"%s\" must be an array of "
-                                               "scene ids", key);
-        cJSON_AddItemToObject(to, key, cJSON_Duplicate(v, 1));
-        return 0;
-}
 
 typedef struct int_param {
         const char *name;
@@ -80,7 +66,7 @@ int rsd_rpc_train_start(rsd_daemon *d, rsd_client *c, const cJSON *params, rsd_r
                 if (v >= 0 && cJSON_GetObjectItemCaseSensitive(params, ip->name))
                         cJSON_AddNumberToObject(p, ip->name, (double)v);
         }
-        if (copy_ids(r, params, "scenes", p) < 0 || copy_ids(r, params, "val_scenes", p) < 0) {
+        if (rsd_rpc_copy_scene_ids(r, params, "scenes", p) < 0 || rsd_rpc_copy_scene_ids(r, params, "val_scenes", p) < 0) {
                 cJSON_Delete(p);
                 return r->error_code;
         }

@@ -134,20 +134,6 @@ static cJSON *loss_json(const loss_sum *s) {
         return o;
 }
 
-static void draw_normal(float *z, size_t n, uint64_t seed) {
-        uint64_t s = seed;
-        for (size_t i = 0; i < n; i += 2) {
-                s = rsd_hash64(s + 0x9e3779b97f4a7c15ull);
-                double u1 = ((s >> 11) + 1.0) * (1.0 / 9007199254740994.0);
-                s = rsd_hash64(s + 0x9e3779b97f4a7c15ull);
-                double u2 = (s >> 11) * (1.0 / 9007199254740992.0);
-                double r = sqrt(-2.0 * log(u1));
-                z[i] = (float)(r * cos(2 * M_PI * u2));
-                if (i + 1 < n)
-                        z[i + 1] = (float)(r * sin(2 * M_PI * u2));
-        }
-}
-
 static uint64_t mix(uint64_t seed, uint64_t a, uint64_t b) {
         return rsd_hash64(seed ^ rsd_hash64(a * 0x100000001b3ull ^ rsd_hash64(b + 0x51ed27)));
 }
@@ -232,7 +218,7 @@ static int validate(rsd_vae *v, const rsd_vae_dataset *val, int max_frames, uint
                 pairs[nb][1] = (int32_t)flat;
                 if (++nb == batch || i == take - 1) {
                         rsd_vae_losses l;
-                        draw_normal(eps, (size_t)nb * cfg->z_dim, mix(seed, 0xfa1, (uint64_t)i));
+                        rsd_vae_normal_fill(eps, (size_t)nb * cfg->z_dim, mix(seed, 0xfa1, (uint64_t)i));
                         k = rsd_vae_dataset_batch(val, (const int32_t (*)[2])pairs, nb, mix(seed, 0xfa2, (uint64_t)i),
                                                   cond, target);
                         if (k == 0)
@@ -441,7 +427,7 @@ int rsd_vae_train_run(rsd_job_ctx *c) {
                         }
                         int m = (int)(nf - (int64_t)b * batch < batch ? nf - (int64_t)b * batch : batch);
                         rsd_vae_losses l;
-                        draw_normal(eps, (size_t)m * cfg.z_dim, mix(seed, (uint64_t)epoch, (uint64_t)b * 2));
+                        rsd_vae_normal_fill(eps, (size_t)m * cfg.z_dim, mix(seed, (uint64_t)epoch, (uint64_t)b * 2));
                         k = rsd_vae_dataset_batch(&train, (const int32_t (*)[2])(order + (int64_t)b * batch), m,
                                                   mix(seed, (uint64_t)epoch, (uint64_t)b * 2 + 1), cond, target);
                         if (k == 0)
