@@ -461,7 +461,8 @@ int rsd_vae_train_run(rsd_job_ctx *c) {
                         if (isfinite(ts.best_val))
                                 cJSON_AddNumberToObject(det, "best_val_loss", ts.best_val);
                         cJSON_AddNumberToObject(det, "eta_s", eta);
-                        rsd_job_progress_detail(c, (epoch + (double)(b + 1) / batches) / max_epochs, stage, det, false);
+                        /* throttled, but the first batch of an epoch always reports */
+                        rsd_job_progress_detail(c, (epoch + (double)(b + 1) / batches) / max_epochs, stage, det, b == 0);
                 }
                 loss_sum vl;
                 yield_to_recording(c, (double)(epoch + 1) / max_epochs);

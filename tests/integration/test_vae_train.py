@@ -181,6 +181,31 @@ class VaeTrain(rsdtest.RsdTestCase):
         c.call("model.delete", {"name": "v"})
         self.assertEqual(rsdtest.db_query(d.db, "SELECT count(*) AS n FROM vae_weights"), [{"n": 0}])
 
+    def test_clean_stop_resumes(self):
+        """SIGTERM mid-training: the job goes back to the queue with its checkpoint and the next
+        rsdd runs it on from there; a cancel then removes the checkpoint."""
+        d = self.daemon()
+        noiseloop.record_scenes(self, d, 2, 12, label="s")
+        c = self.client(d)
+        c.call("events.subscribe", {"topics": ["job"]})
+        job = c.call("train.start", {"kind": "vae", "label": "s", "size": SIZE, "config": TINY, "epochs": 100000,
+                                     "batch": 4, "name": "s1"})["job_id"]
+        self.progress_until(c, job, lambda p: p.get("checkpoint") and p["epoch"] >= 1)
+        c.close()
+        d.stop()
+        rows = rsdtest.db_query(d.db, "SELECT state, stage FROM jobs WHERE id = ?", (job,))
+        self.assertEqual(rows[0]["state"], "queued", rows)
+        self.assertRegex(rows[0]["stage"], "resumes from its checkpoint")
+        d.start()
+        c = self.client(d)
+        c.call("events.subscribe", {"topics": ["job"]})
+        seen = self.progress_until(c, job, lambda p: p.get("checkpoint"))
+        self.assertGreaterEqual(seen[-1]["epoch"], 2, "the epochs go on from the checkpoint")
+        self.assertIn("resuming from the checkpoint of epoch", d.log())
+        c.call("job.cancel", {"id": job})
+        self.assertEqual(noiseloop.wait_job(c, job)["state"], "cancelled")
+        self.assertEqual(glob.glob(os.path.join(os.path.dirname(d.db), "vae-checkpoints", "*")), [])
+
     def test_rsdctl_train_and_recording_during_training(self):
         d = self.daemon()
         noiseloop.record_scenes(self, d, 2, 20, label="r")
