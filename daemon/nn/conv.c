@@ -1,5 +1,8 @@
 /* Convolution and transposed convolution: im2col/col2im + GEMM over tiles of samples, and
  * the direct loops that test them. */
+/* The copy loops are worth vectorising, and -O2 of gcc 12 hardly does; the hot ones also get
+ * an AVX2 clone (CLONES), picked at load time. */
+#pragma GCC optimize("O3")
 #include <errno.h>
 #include <string.h>
 
@@ -11,6 +14,15 @@
 #define TILE_COLUMNS 1024
 /* Scratch may grow past one sample's im2col up to this for the sake of a wider tile. */
 #define TILE_COL_FLOATS ((size_t)8 << 20)
+/* Stride 2 splits each big-side row into its even and odd pixels, on the stack, up to this
+ * width (wider rows take the general loop). */
+#define PHASE_MAX_W 2048
+
+#if defined(__x86_64__) && defined(__GNUC__) && !defined(__clang__)
+#define CLONES __attribute__((target_clones("avx2", "default")))
+#else
+#define CLONES
+#endif
 
 int rsd_conv_shape_conv(rsd_conv_shape *s, int n, int cin, int cout, int h, int w, int k, int stride, int pad) {
         if (n < 1 || cin < 1 || cout < 1 || k < 1 || stride < 1 || pad < 0 || h + 2 * pad < k || w + 2 * pad < k)
@@ -66,6 +78,8 @@ typedef struct col_job {
         float *big;             /* first sample of the tile */
         float *col;
         size_t ld;              /* columns of col: tile × small pixels */
+        bool overwrite;         /* col2im: the big side is set, not added to (+ bias if any) */
+        const float *bias;
 } col_job;
 
 /* The range of ow whose input column ow·stride − pad + kw is inside [0, w). */
@@ -80,12 +94,52 @@ static void valid_range(int w, int wo, int stride, int pad, int kw, int *lo, int
                 *hi = *lo;
 }
 
-static void im2col_item(void *ctx, int item) {
+/* Stride 2: row ih of the image split into even (ev) and odd (od) pixels once, then each
+ * kernel column kw copies a contiguous run of one of them (pixel 2·ow + off). */
+CLONES static void im2col_item_s2(const col_job *j, const float *img, float *col0) {
+        const rsd_conv_shape *s = j->s;
+        int k = s->k, p = s->pad, wo = s->wo;
+        float ev[PHASE_MAX_W / 2 + 1], od[PHASE_MAX_W / 2 + 1];
+        for (int kh = 0; kh < k; kh++)
+                for (int oh = 0; oh < s->ho; oh++) {
+                        int ih = oh * 2 - p + kh;
+                        float *d0 = col0 + (size_t)kh * k * j->ld + (size_t)oh * wo;
+                        if (ih < 0 || ih >= s->h) {
+                                for (int kw = 0; kw < k; kw++)
+                                        memset(d0 + (size_t)kw * j->ld, 0, sizeof(float) * wo);
+                                continue;
+                        }
+                        const float *src = img + (size_t)ih * s->w;
+                        for (int i = 0; i < s->w / 2; i++) {
+                                ev[i] = src[2 * i];
+                                od[i] = src[2 * i + 1];
+                        }
+                        if (s->w & 1)
+                                ev[s->w / 2] = src[s->w - 1];
+                        for (int kw = 0; kw < k; kw++) {
+                                float *d = d0 + (size_t)kw * j->ld;
+                                int lo, hi, off = kw - p, e = off >= 0 ? off / 2 : -((1 - off) / 2);
+                                valid_range(s->w, wo, 2, p, kw, &lo, &hi);
+                                const float *ph = (off & 1) ? od : ev;
+                                if (lo > 0)
+                                        memset(d, 0, sizeof(float) * lo);
+                                memcpy(d + lo, ph + lo + e, sizeof(float) * (hi - lo));
+                                if (hi < wo)
+                                        memset(d + hi, 0, sizeof(float) * (wo - hi));
+                        }
+                }
+}
+
+CLONES static void im2col_item(void *ctx, int item) {
         const col_job *j = ctx;
         const rsd_conv_shape *s = j->s;
         int t = item / j->c, c = item % j->c, k = s->k, st = s->stride, p = s->pad;
         size_t hw = (size_t)s->ho * s->wo;
         const float *img = j->big + ((size_t)t * j->c + c) * s->h * s->w;
+        if (st == 2 && s->w <= PHASE_MAX_W) {
+                im2col_item_s2(j, img, j->col + (size_t)c * k * k * j->ld + t * hw);
+                return;
+        }
         for (int kh = 0; kh < k; kh++)
                 for (int kw = 0; kw < k; kw++) {
                         float *row = j->col + ((size_t)(c * k + kh) * k + kw) * j->ld + t * hw;
@@ -116,12 +170,63 @@ static void im2col_item(void *ctx, int item) {
                 }
 }
 
-static void col2im_item(void *ctx, int item) {
+/* Stride 2: big-side row ih gathers, from every (kh, kw) whose taps land on it, into its even
+ * and odd pixels (contiguous adds), then is interleaved into the image once. */
+CLONES static void col2im_item_s2(const col_job *j, float *img, const float *col0, float bias) {
+        const rsd_conv_shape *s = j->s;
+        int k = s->k, p = s->pad, wo = s->wo, ne = (s->w + 1) / 2, no = s->w / 2;
+        float ev[PHASE_MAX_W / 2 + 1], od[PHASE_MAX_W / 2 + 1];
+        for (int ih = 0; ih < s->h; ih++) {
+                for (int i = 0; i < ne; i++)
+                        ev[i] = 0;
+                for (int i = 0; i < no; i++)
+                        od[i] = 0;
+                for (int kh = (ih + p) & 1; kh < k; kh += 2) {
+                        int a = ih + p - kh, oh = a / 2;
+                        if (a < 0 || oh >= s->ho)
+                                continue;
+                        const float *d0 = col0 + (size_t)kh * k * j->ld + (size_t)oh * wo;
+                        for (int kw = 0; kw < k; kw++) {
+                                const float *d = d0 + (size_t)kw * j->ld;
+                                int lo, hi, off = kw - p, e = off >= 0 ? off / 2 : -((1 - off) / 2);
+                                valid_range(s->w, wo, 2, p, kw, &lo, &hi);
+                                float *ph = (off & 1) ? od : ev;
+                                for (int ow = lo; ow < hi; ow++)
+                                        ph[ow + e] += d[ow];
+                        }
+                }
+                float *dst = img + (size_t)ih * s->w;
+                if (j->overwrite) {
+                        for (int i = 0; i < no; i++) {
+                                dst[2 * i] = ev[i] + bias;
+                                dst[2 * i + 1] = od[i] + bias;
+                        }
+                        if (ne > no)
+                                dst[s->w - 1] = ev[no] + bias;
+                } else {
+                        for (int i = 0; i < no; i++) {
+                                dst[2 * i] += ev[i];
+                                dst[2 * i + 1] += od[i];
+                        }
+                        if (ne > no)
+                                dst[s->w - 1] += ev[no];
+                }
+        }
+}
+
+CLONES static void col2im_item(void *ctx, int item) {
         const col_job *j = ctx;
         const rsd_conv_shape *s = j->s;
         int t = item / j->c, c = item % j->c, k = s->k, st = s->stride, p = s->pad;
-        size_t hw = (size_t)s->ho * s->wo;
-        float *img = j->big + ((size_t)t * j->c + c) * s->h * s->w;
+        size_t hw = (size_t)s->ho * s->wo, big = (size_t)s->h * s->w;
+        float *img = j->big + ((size_t)t * j->c + c) * big;
+        float bias = j->overwrite && j->bias ? j->bias[c] : 0;
+        if (st == 2 && s->w <= PHASE_MAX_W) {
+                col2im_item_s2(j, img, j->col + (size_t)c * k * k * j->ld + t * hw, bias);
+                return;
+        }
+        if (j->overwrite)
+                memset(img, 0, sizeof(float) * big);
         for (int kh = 0; kh < k; kh++)
                 for (int kw = 0; kw < k; kw++) {
                         const float *row = j->col + ((size_t)(c * k + kh) * k + kw) * j->ld + t * hw;
@@ -142,59 +247,105 @@ static void col2im_item(void *ctx, int item) {
                                                 dst[ow * st + off] += d[ow];
                         }
                 }
+        if (bias != 0)
+                for (size_t i = 0; i < big; i++)
+                        img[i] += bias;
 }
 
 static void im2col(const rsd_conv_shape *s, int c, const float *big, int tile, float *col) {
-        col_job j = { s, c, (float *)big, col, (size_t)tile * s->ho * s->wo };
+        col_job j = { s, c, (float *)big, col, (size_t)tile * s->ho * s->wo, false, NULL };
         rsd_nn_parallel_for(tile * c, im2col_item, &j);
 }
 
-static void col2im(const rsd_conv_shape *s, int c, float *big, int tile, const float *col) {
-        col_job j = { s, c, big, (float *)col, (size_t)tile * s->ho * s->wo };
+/* overwrite: set the tile's images (plus bias, may be NULL) instead of adding to them. */
+static void col2im(const rsd_conv_shape *s, int c, float *big, int tile, const float *col, bool overwrite,
+                   const float *bias) {
+        col_job j = { s, c, big, (float *)col, (size_t)tile * s->ho * s->wo, overwrite, bias };
         rsd_nn_parallel_for(tile * c, col2im_item, &j);
 }
 
-/* Tile layout [c][t·hw + pixel] ↔ NCHW [t][c][pixel]. */
-static void gather(const float *src, int tile, int c, size_t hw, float *dst) {
-        for (int t = 0; t < tile; t++)
-                for (int ch = 0; ch < c; ch++)
-                        memcpy(dst + (size_t)ch * tile * hw + t * hw, src + ((size_t)t * c + ch) * hw, sizeof(float) * hw);
+/* Tile layout [c][t·hw + pixel] ↔ NCHW [t][c][pixel], one pool item per (sample, channel). */
+typedef struct move_job {
+        const float *src;
+        float *dst;
+        const float *bias;
+        int tile, c;
+        size_t hw;
+        bool add;
+} move_job;
+
+static void gather_item(void *ctx, int item) {
+        const move_job *j = ctx;
+        int t = item / j->c, ch = item % j->c;
+        memcpy(j->dst + (size_t)ch * j->tile * j->hw + t * j->hw, j->src + ((size_t)t * j->c + ch) * j->hw,
+               sizeof(float) * j->hw);
 }
 
-static void scatter(const float *src, int tile, int c, size_t hw, float *dst, bool add) {
-        for (int t = 0; t < tile; t++)
-                for (int ch = 0; ch < c; ch++) {
-                        const float *a = src + (size_t)ch * tile * hw + t * hw;
-                        float *d = dst + ((size_t)t * c + ch) * hw;
-                        if (add)
-                                for (size_t i = 0; i < hw; i++)
-                                        d[i] += a[i];
-                        else
-                                memcpy(d, a, sizeof(float) * hw);
-                }
+CLONES static void scatter_item(void *ctx, int item) {
+        const move_job *j = ctx;
+        int t = item / j->c, ch = item % j->c;
+        const float *a = j->src + (size_t)ch * j->tile * j->hw + t * j->hw;
+        float *d = j->dst + ((size_t)t * j->c + ch) * j->hw;
+        if (j->add)
+                for (size_t i = 0; i < j->hw; i++)
+                        d[i] += a[i];
+        else if (j->bias)
+                for (size_t i = 0; i < j->hw; i++)
+                        d[i] = a[i] + j->bias[ch];
+        else
+                memcpy(d, a, sizeof(float) * j->hw);
+}
+
+static void gather(const float *src, int tile, int c, size_t hw, float *dst) {
+        move_job j = { src, dst, NULL, tile, c, hw, false };
+        rsd_nn_parallel_for(tile * c, gather_item, &j);
+}
+
+/* dst = src (+ bias per channel), or dst += src. */
+static void scatter(const float *src, int tile, int c, size_t hw, float *dst, bool add, const float *bias) {
+        move_job j = { src, dst, bias, tile, c, hw, add };
+        rsd_nn_parallel_for(tile * c, scatter_item, &j);
+}
+
+CLONES static void add_bias_item(void *ctx, int item) {
+        const move_job *j = ctx;
+        float *d = j->dst + (size_t)item * j->hw, v = j->bias[item % j->c];
+        for (size_t p = 0; p < j->hw; p++)
+                d[p] += v;
 }
 
 static void add_bias(float *y, int n, int c, size_t hw, const float *b) {
-        for (int i = 0; i < n; i++)
-                for (int ch = 0; ch < c; ch++) {
-                        float *d = y + ((size_t)i * c + ch) * hw, v = b[ch];
-                        for (size_t p = 0; p < hw; p++)
-                                d[p] += v;
-                }
+        move_job j = { NULL, y, b, n, c, hw, true };
+        rsd_nn_parallel_for(n * c, add_bias_item, &j);
+}
+
+typedef struct sum_job {
+        const float *dy;
+        int n, c;
+        size_t hw;
+        float *db;
+} sum_job;
+
+CLONES static void sum_bias_item(void *ctx, int ch) {
+        const sum_job *j = ctx;
+        double acc = 0;
+        for (int i = 0; i < j->n; i++) {
+                const float *d = j->dy + ((size_t)i * j->c + ch) * j->hw;
+                float part[8] = { 0 };
+                size_t p = 0;
+                for (; p + 8 <= j->hw; p += 8)
+                        for (int l = 0; l < 8; l++)
+                                part[l] += d[p + l];
+                for (; p < j->hw; p++)
+                        part[0] += d[p];
+                acc += (double)((part[0] + part[4]) + (part[1] + part[5])) + ((part[2] + part[6]) + (part[3] + part[7]));
+        }
+        j->db[ch] += (float)acc;
 }
 
 static void sum_bias(const float *dy, int n, int c, size_t hw, float *db) {
-        for (int ch = 0; ch < c; ch++) {
-                double acc = 0;
-                for (int i = 0; i < n; i++) {
-                        const float *d = dy + ((size_t)i * c + ch) * hw;
-                        float part = 0;
-                        for (size_t p = 0; p < hw; p++)
-                                part += d[p];
-                        acc += part;
-                }
-                db[ch] += (float)acc;
-        }
+        sum_job j = { dy, n, c, hw, db };
+        rsd_nn_parallel_for(c, sum_bias_item, &j);
 }
 
 /* ---- convolution ---- */
@@ -210,10 +361,10 @@ void rsd_conv2d_forward(const rsd_conv_shape *s, const float *x, const float *w,
                 float *out = tn == 1 ? y + (size_t)t0 * s->cout * hw : ws->tmp;
                 rsd_nn_gemm(false, false, s->cout, ld, (int)rows, 1.0f, w, (int)rows, ws->col, ld, 0.0f, out, ld);
                 if (tn > 1)
-                        scatter(ws->tmp, tn, s->cout, hw, y + (size_t)t0 * s->cout * hw, false);
+                        scatter(ws->tmp, tn, s->cout, hw, y + (size_t)t0 * s->cout * hw, false, b);
+                else if (b)
+                        add_bias(out, 1, s->cout, hw, b);
         }
-        if (b)
-                add_bias(y, s->n, s->cout, hw, b);
 }
 
 void rsd_conv2d_backward(const rsd_conv_shape *s, const float *x, const float *w, const float *dy, float *dx,
@@ -232,7 +383,7 @@ void rsd_conv2d_backward(const rsd_conv_shape *s, const float *x, const float *w
                 rsd_nn_gemm(false, true, s->cout, (int)rows, ld, 1.0f, g, ld, ws->col, ld, 1.0f, dw, (int)rows);
                 if (dx) {
                         rsd_nn_gemm(true, false, (int)rows, ld, s->cout, 1.0f, w, (int)rows, g, ld, 0.0f, ws->col, ld);
-                        col2im(s, s->cin, dx + (size_t)t0 * s->cin * big, tn, ws->col);
+                        col2im(s, s->cin, dx + (size_t)t0 * s->cin * big, tn, ws->col, false, NULL);
                 }
         }
         if (db)
@@ -245,7 +396,6 @@ void rsd_convT_forward(const rsd_conv_shape *s, const float *x, const float *w, 
                        const rsd_conv_scratch *ws) {
         size_t hw = (size_t)s->ho * s->wo, big = (size_t)s->h * s->w, rows = col_rows(s, true);
         int tile = pick_tile(s, true);
-        memset(y, 0, sizeof(float) * s->n * s->cout * big);
         for (int t0 = 0; t0 < s->n; t0 += tile) {
                 int tn = s->n - t0 < tile ? s->n - t0 : tile;
                 int ld = (int)(tn * hw);
@@ -255,10 +405,8 @@ void rsd_convT_forward(const rsd_conv_shape *s, const float *x, const float *w, 
                         in = ws->tmp;
                 }
                 rsd_nn_gemm(true, false, (int)rows, ld, s->cin, 1.0f, w, (int)rows, in, ld, 0.0f, ws->col, ld);
-                col2im(s, s->cout, y + (size_t)t0 * s->cout * big, tn, ws->col);
+                col2im(s, s->cout, y + (size_t)t0 * s->cout * big, tn, ws->col, true, b);
         }
-        if (b)
-                add_bias(y, s->n, s->cout, big, b);
 }
 
 void rsd_convT_backward(const rsd_conv_shape *s, const float *x, const float *w, const float *dy, float *dx,
@@ -283,7 +431,7 @@ void rsd_convT_backward(const rsd_conv_shape *s, const float *x, const float *w,
                                 /* tmp held the gathered input, which dW has consumed. */
                                 rsd_nn_gemm(false, false, s->cin, ld, (int)rows, 1.0f, w, (int)rows, ws->col, ld, 0.0f,
                                             ws->tmp, ld);
-                                scatter(ws->tmp, tn, s->cin, hw, dx + (size_t)t0 * s->cin * hw, true);
+                                scatter(ws->tmp, tn, s->cin, hw, dx + (size_t)t0 * s->cin * hw, true, NULL);
                         }
                 }
         }

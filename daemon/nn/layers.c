@@ -1,4 +1,7 @@
 /* Batch norm, activations, concat, reparameterisation, losses, Adam. */
+/* As conv.c: vectorised loops (sums in 8 lanes, so that they may be), AVX2 clones of the hot
+ * ones. */
+#pragma GCC optimize("O3")
 #include <math.h>
 #include <string.h>
 
@@ -7,6 +10,18 @@
 
 /* Elementwise work is split in chunks this large for the pool; smaller arrays run inline. */
 #define CHUNK ((size_t)1 << 16)
+
+#if defined(__x86_64__) && defined(__GNUC__) && !defined(__clang__)
+#define CLONES __attribute__((target_clones("avx2", "default")))
+#else
+#define CLONES
+#endif
+
+#define LANES 8
+
+static inline double lanes_sum(const float *l) {
+        return (double)((l[0] + l[4]) + (l[1] + l[5])) + (double)((l[2] + l[6]) + (l[3] + l[7]));
+}
 
 /* ---- batch normalisation, one pool item per channel ---- */
 
@@ -25,25 +40,35 @@ static inline const float *plane(const float *p, int c, size_t hw, int i, int ch
         return p + ((size_t)i * c + ch) * hw;
 }
 
-static void bn_train_item(void *ctx, int ch) {
+CLONES static void bn_train_item(void *ctx, int ch) {
         const bn_job *j = ctx;
+        size_t hw = j->hw, n8 = hw & ~(size_t)(LANES - 1);
         double s = 0;
         for (int i = 0; i < j->n; i++) {
-                const float *x = plane(j->x, j->c, j->hw, i, ch);
-                float part = 0;
-                for (size_t p = 0; p < j->hw; p++)
-                        part += x[p];
-                s += part;
+                const float *x = plane(j->x, j->c, hw, i, ch);
+                float l[LANES] = { 0 };
+                for (size_t p = 0; p < n8; p += LANES)
+                        for (int q = 0; q < LANES; q++)
+                                l[q] += x[p + q];
+                for (size_t p = n8; p < hw; p++)
+                        l[0] += x[p];
+                s += lanes_sum(l);
         }
-        double cnt = (double)j->n * j->hw, mean = s / cnt, ss = 0;
+        double cnt = (double)j->n * hw, mean = s / cnt, ss = 0;
+        float m = (float)mean;
         for (int i = 0; i < j->n; i++) {
-                const float *x = plane(j->x, j->c, j->hw, i, ch);
-                float m = (float)mean, part = 0;
-                for (size_t p = 0; p < j->hw; p++) {
+                const float *x = plane(j->x, j->c, hw, i, ch);
+                float l[LANES] = { 0 };
+                for (size_t p = 0; p < n8; p += LANES)
+                        for (int q = 0; q < LANES; q++) {
+                                float d = x[p + q] - m;
+                                l[q] += d * d;
+                        }
+                for (size_t p = n8; p < hw; p++) {
                         float d = x[p] - m;
-                        part += d * d;
+                        l[0] += d * d;
                 }
-                ss += part;
+                ss += lanes_sum(l);
         }
         double var = ss / cnt;
         float inv = (float)(1.0 / sqrt(var + j->eps));
@@ -57,20 +82,20 @@ static void bn_train_item(void *ctx, int ch) {
         /* y = a·x + b with a = γ·invstd, b = β − mean·a. */
         float a = j->gamma[ch] * inv, b = j->beta[ch] - (float)mean * a, leak = j->leak;
         for (int i = 0; i < j->n; i++) {
-                const float *x = plane(j->x, j->c, j->hw, i, ch);
-                float *y = j->y + ((size_t)i * j->c + ch) * j->hw;
+                const float *x = plane(j->x, j->c, hw, i, ch);
+                float *y = j->y + ((size_t)i * j->c + ch) * hw;
                 if (j->fuse_lrelu)
-                        for (size_t p = 0; p < j->hw; p++) {
+                        for (size_t p = 0; p < hw; p++) {
                                 float v = a * x[p] + b;
                                 y[p] = v > 0 ? v : leak * v;
                         }
                 else
-                        for (size_t p = 0; p < j->hw; p++)
+                        for (size_t p = 0; p < hw; p++)
                                 y[p] = a * x[p] + b;
         }
 }
 
-static void bn_infer_item(void *ctx, int ch) {
+CLONES static void bn_infer_item(void *ctx, int ch) {
         const bn_job *j = ctx;
         float inv = (float)(1.0 / sqrt((double)j->rv_in[ch] + j->eps));
         float a = j->gamma[ch] * inv, b = j->beta[ch] - j->rm_in[ch] * a, leak = j->leak;
@@ -90,46 +115,45 @@ static void bn_infer_item(void *ctx, int ch) {
 
 /* dx = invstd·(dy' − mean(dy') − x̂·mean(dy'·x̂))·γ, with dy' the gradient at the BN output
  * (through the leaky ReLU when fused). */
-static void bn_backward_item(void *ctx, int ch) {
+CLONES static void bn_backward_item(void *ctx, int ch) {
         const bn_job *j = ctx;
+        size_t hw = j->hw, n8 = hw & ~(size_t)(LANES - 1);
         float mean = j->mean[ch], inv = j->invstd[ch], g = j->gamma[ch];
-        float a = g * inv, b = j->fuse_lrelu ? j->beta[ch] - mean * a : 0, leak = j->leak;
+        float a = g * inv, b = j->fuse_lrelu ? j->beta[ch] - mean * a : 0;
+        /* Without the fusion the slope is 1 on both sides. */
+        float leak = j->fuse_lrelu ? j->leak : 1.0f;
         double sdy = 0, sdyx = 0;
         for (int i = 0; i < j->n; i++) {
-                const float *x = plane(j->x, j->c, j->hw, i, ch);
-                const float *dy = plane(j->dy_in, j->c, j->hw, i, ch);
-                float p1 = 0, p2 = 0;
-                if (j->fuse_lrelu)
-                        for (size_t p = 0; p < j->hw; p++) {
-                                float d = a * x[p] + b > 0 ? dy[p] : leak * dy[p];
-                                p1 += d;
-                                p2 += d * (x[p] - mean);
+                const float *x = plane(j->x, j->c, hw, i, ch);
+                const float *dy = plane(j->dy_in, j->c, hw, i, ch);
+                float l1[LANES] = { 0 }, l2[LANES] = { 0 };
+                for (size_t p = 0; p < n8; p += LANES)
+                        for (int q = 0; q < LANES; q++) {
+                                float xv = x[p + q], d = a * xv + b > 0 ? dy[p + q] : leak * dy[p + q];
+                                l1[q] += d;
+                                l2[q] += d * (xv - mean);
                         }
-                else
-                        for (size_t p = 0; p < j->hw; p++) {
-                                p1 += dy[p];
-                                p2 += dy[p] * (x[p] - mean);
-                        }
-                sdy += p1;
-                sdyx += p2;
+                for (size_t p = n8; p < hw; p++) {
+                        float d = a * x[p] + b > 0 ? dy[p] : leak * dy[p];
+                        l1[0] += d;
+                        l2[0] += d * (x[p] - mean);
+                }
+                sdy += lanes_sum(l1);
+                sdyx += lanes_sum(l2);
         }
-        double cnt = (double)j->n * j->hw;
+        double cnt = (double)j->n * hw;
         j->dbeta[ch] += (float)sdy;
         j->dgamma[ch] += (float)(sdyx * inv);
         /* dx = a·(d − mdy − (x − mean)·inv²·mdyx) */
         float mdy = (float)(sdy / cnt), k2 = (float)(sdyx / cnt) * inv * inv;
         for (int i = 0; i < j->n; i++) {
-                const float *x = plane(j->x, j->c, j->hw, i, ch);
-                const float *dy = plane(j->dy_in, j->c, j->hw, i, ch);
-                float *dx = j->dx + ((size_t)i * j->c + ch) * j->hw;
-                if (j->fuse_lrelu)
-                        for (size_t p = 0; p < j->hw; p++) {
-                                float d = a * x[p] + b > 0 ? dy[p] : leak * dy[p];
-                                dx[p] = a * (d - mdy - (x[p] - mean) * k2);
-                        }
-                else
-                        for (size_t p = 0; p < j->hw; p++)
-                                dx[p] = a * (dy[p] - mdy - (x[p] - mean) * k2);
+                const float *x = plane(j->x, j->c, hw, i, ch);
+                const float *dy = plane(j->dy_in, j->c, hw, i, ch);
+                float *dx = j->dx + ((size_t)i * j->c + ch) * hw;
+                for (size_t p = 0; p < hw; p++) {
+                        float xv = x[p], d = a * xv + b > 0 ? dy[p] : leak * dy[p];
+                        dx[p] = a * (d - mdy - (xv - mean) * k2);
+                }
         }
 }
 
@@ -320,7 +344,7 @@ typedef struct adam_job {
         float lr, b1, b2, eps, c1, c2;
 } adam_job;
 
-static void adam_item(void *ctx, int i) {
+CLONES static void adam_item(void *ctx, int i) {
         const adam_job *j = ctx;
         size_t lo = (size_t)i * CHUNK, hi = lo + CHUNK < j->count ? lo + CHUNK : j->count;
         float b1 = j->b1, b2 = j->b2, c1 = j->c1, c2 = j->c2, lr = j->lr, eps = j->eps;

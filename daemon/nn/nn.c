@@ -8,12 +8,19 @@
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
+#include <sys/resource.h>
+#include <sys/syscall.h>
 #include <time.h>
 #include <unistd.h>
 
 #include "daemon/nn/nn.h"
 
 #define POOL_MAX 64
+#define POOL_NICE 10
+/* A GEMM is split over the pool when it has at least this many flops (below, the fork costs
+ * more than it saves) and its split side at least GEMM_SPLIT_MIN rows or columns a thread. */
+#define GEMM_PAR_FLOPS 4e6
+#define GEMM_SPLIT_MIN 32
 
 static struct {
         pthread_mutex_t lock;
@@ -26,11 +33,14 @@ static struct {
         int n;
         atomic_int next;
         int active;             /* workers still in the current job */
+        bool busy;              /* a caller owns the pool (two jobs may compute at once) */
         bool stop;
 } pool = { .lock = PTHREAD_MUTEX_INITIALIZER, .wake = PTHREAD_COND_INITIALIZER,
            .done = PTHREAD_COND_INITIALIZER };
 
 static int threads_total = 1;
+/* Set in the pool's workers and in the caller while it runs items: a GEMM there runs whole. */
+static _Thread_local bool in_pool;
 
 static struct {
         bool on;
@@ -45,6 +55,9 @@ static void run_items(void (*fn)(void *, int), void *ctx, int n) {
 
 static void *pool_main(void *arg) {
         uint64_t seen = 0;
+        in_pool = true;
+        /* Background work: a nice-0 thread (the recorder) preempts this one. Best effort. */
+        (void)setpriority(PRIO_PROCESS, (id_t)syscall(SYS_gettid), POOL_NICE);
         pthread_mutex_lock(&pool.lock);
         for (;;) {
                 while (!pool.stop && pool.generation == seen)
@@ -88,7 +101,12 @@ int rsd_nn_set_threads(int n) {
         }
         if (n > POOL_MAX)
                 n = POOL_MAX;
-        openblas_set_num_threads(n);
+        /* OpenBLAS never threads: its threads would run at the caller's priority and spin
+         * between calls. The pool splits GEMMs instead (rsd_nn_gemm). */
+        openblas_set_num_threads(1);
+        if (n == threads_total && pool.nthreads == n - 1)
+                return 0;
+        /* not while a job computes: call it at start-up (rsdd does, in main) */
         pool_stop();
         threads_total = n;
         for (int i = 0; i < n - 1; i++) {
@@ -115,7 +133,20 @@ void rsd_nn_parallel_for(int n, void (*fn)(void *ctx, int i), void *ctx) {
                         fn(ctx, i);
                 return;
         }
+        if (in_pool) {
+                for (int i = 0; i < n; i++)
+                        fn(ctx, i);
+                return;
+        }
         pthread_mutex_lock(&pool.lock);
+        if (pool.busy) {
+                /* another thread's job has the pool: this one computes alone rather than wait */
+                pthread_mutex_unlock(&pool.lock);
+                for (int i = 0; i < n; i++)
+                        fn(ctx, i);
+                return;
+        }
+        pool.busy = true;
         pool.fn = fn;
         pool.ctx = ctx;
         pool.n = n;
@@ -124,10 +155,13 @@ void rsd_nn_parallel_for(int n, void (*fn)(void *ctx, int i), void *ctx) {
         pool.generation++;
         pthread_cond_broadcast(&pool.wake);
         pthread_mutex_unlock(&pool.lock);
+        in_pool = true;
         run_items(fn, ctx, n);
+        in_pool = false;
         pthread_mutex_lock(&pool.lock);
         while (pool.active > 0)
                 pthread_cond_wait(&pool.done, &pool.lock);
+        pool.busy = false;
         pthread_mutex_unlock(&pool.lock);
 }
 
@@ -152,13 +186,58 @@ static double now_sec(void) {
         return ts.tv_sec + ts.tv_nsec * 1e-9;
 }
 
+typedef struct gemm_job {
+        bool ta, tb, split_n;
+        int m, n, k, step;
+        float alpha, beta;
+        const float *a, *b;
+        float *c;
+        int lda, ldb, ldc;
+} gemm_job;
+
+static void sgemm(bool ta, bool tb, int m, int n, int k, float alpha, const float *a, int lda, const float *b,
+                  int ldb, float beta, float *c, int ldc) {
+        cblas_sgemm(CblasRowMajor, ta ? CblasTrans : CblasNoTrans, tb ? CblasTrans : CblasNoTrans, m, n, k, alpha,
+                    a, lda, b, ldb, beta, c, ldc);
+}
+
+/* Part i: a block of C's columns (op(B)'s columns) or of its rows (op(A)'s rows). */
+static void gemm_item(void *ctx, int i) {
+        const gemm_job *j = ctx;
+        int lo = i * j->step, len = (j->split_n ? j->n : j->m) - lo;
+        if (len > j->step)
+                len = j->step;
+        if (len <= 0)
+                return;
+        if (j->split_n) {
+                const float *b = j->tb ? j->b + (size_t)lo * j->ldb : j->b + lo;
+                sgemm(j->ta, j->tb, j->m, len, j->k, j->alpha, j->a, j->lda, b, j->ldb, j->beta, j->c + lo, j->ldc);
+        } else {
+                const float *a = j->ta ? j->a + lo : j->a + (size_t)lo * j->lda;
+                sgemm(j->ta, j->tb, len, j->n, j->k, j->alpha, a, j->lda, j->b, j->ldb, j->beta,
+                      j->c + (size_t)lo * j->ldc, j->ldc);
+        }
+}
+
 void rsd_nn_gemm(bool trans_a, bool trans_b, int m, int n, int k, float alpha, const float *a, int lda,
                  const float *b, int ldb, float beta, float *c, int ldc) {
         if (m <= 0 || n <= 0)
                 return;
         double t0 = counters.on ? now_sec() : 0;
-        cblas_sgemm(CblasRowMajor, trans_a ? CblasTrans : CblasNoTrans, trans_b ? CblasTrans : CblasNoTrans,
-                    m, n, k, alpha, a, lda, b, ldb, beta, c, ldc);
+        int parts = threads_total;
+        bool split_n = n >= m;
+        int side = split_n ? n : m;
+        if (in_pool || parts < 2 || 2.0 * m * n * k < GEMM_PAR_FLOPS || side < 2 * GEMM_SPLIT_MIN) {
+                sgemm(trans_a, trans_b, m, n, k, alpha, a, lda, b, ldb, beta, c, ldc);
+        } else {
+                if (side / parts < GEMM_SPLIT_MIN)
+                        parts = side / GEMM_SPLIT_MIN;
+                /* Blocks of whole cache lines of C (or of B's rows) where the side allows. */
+                int step = (side + parts - 1) / parts;
+                step = (step + 15) & ~15;
+                gemm_job j = { trans_a, trans_b, split_n, m, n, k, step, alpha, beta, a, b, c, lda, ldb, ldc };
+                rsd_nn_parallel_for((side + step - 1) / step, gemm_item, &j);
+        }
         if (counters.on) {
                 counters.seconds += now_sec() - t0;
                 counters.flops += 2.0 * m * n * k;

@@ -352,5 +352,9 @@ int main(int argc, char **argv) {
         int r = rsd_nn_set_threads(b.threads);
         if (r < 0)
                 return die("rsd_nn_set_threads", r);
+        /* the peak is OpenBLAS's own, threaded by OpenBLAS (rsd_nn_set_threads keeps OpenBLAS at
+         * one thread and splits the network's GEMMs over its own pool instead) */
+        if (b.sgemm_peak)
+                openblas_set_num_threads(b.threads);
         return b.sgemm_peak ? run_sgemm_peak(&b) : run_model(&b);
 }
