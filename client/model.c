@@ -655,7 +655,7 @@ int verb_train_start(_unused_ int argc, _unused_ char **argv) {
                 cJSON_AddStringToObject(p, "gt", arg_gt);
         const struct { const char *key; int64_t v; } nums[] = {
                 {"size", arg_size}, {"epochs", arg_epochs}, {"patience", arg_patience}, {"batch", arg_batch},
-                {"seed", arg_seed}, {"threads", arg_threads}, {"samples", arg_samples},
+                {"seed", arg_seed}, {"samples", arg_samples},
         };
         for (size_t i = 0; i < RSD_ARRAY_SIZE(nums); i++)
                 if (nums[i].v >= 0)

@@ -48,7 +48,7 @@ const char *arg_job_state = NULL;
 const char *arg_camera = NULL, *arg_effects = NULL, *arg_candidates = NULL, *arg_params = NULL, *arg_gt = NULL;
 const char *arg_scenes = NULL, *arg_val_scenes = NULL;
 int64_t arg_samples = -1, arg_max_pixels = -1;
-int64_t arg_size = -1, arg_epochs = -1, arg_patience = -1, arg_batch = -1, arg_seed = -1, arg_threads = -1;
+int64_t arg_size = -1, arg_epochs = -1, arg_patience = -1, arg_batch = -1, arg_seed = -1;
 const char *arg_kind = NULL, *arg_name = NULL, *arg_config = NULL;
 
 static const char *arg_socket = NULL;
@@ -339,7 +339,6 @@ enum {
         ARG_BATCH,
         ARG_SEED,
         ARG_CONFIG,
-        ARG_THREADS,
 };
 
 typedef struct option_def {
@@ -477,7 +476,6 @@ static const option_def train_start_options[] = {
           "Stop after N epochs without a better validation\nloss (default 50, the thesis's)" },
         { "batch", 0, required_argument, ARG_BATCH, "N", "Frames per step (default 20, the thesis's)" },
         { "seed", 0, required_argument, ARG_SEED, "N", "Seed of the weights, order and noise (default 1)" },
-        { "threads", 0, required_argument, ARG_THREADS, "N", "Threads (default 0: every core)" },
         { "config", 0, required_argument, ARG_CONFIG, "JSON",
           "Network settings over the defaults, e.g.\n'{\"enc\":[16,32,64,128,128],\"z_dim\":32,\"beta\":0.5}'\n"
           "(keys: kernel z_dim enc up head lambda beta\nlr beta1 beta2 adam_eps bn_momentum bn_eps leak)" },
@@ -1318,10 +1316,7 @@ static int handle_option(int c, const char *vn) {
                 if (parse_int(optarg, 0, INT64_MAX, &arg_seed) < 0)
                         return usage_error(vn, "invalid --seed '%s' (expected an integer >= 0)", optarg);
                 return 0;
-        case ARG_THREADS:
-                if (parse_int(optarg, 0, 256, &arg_threads) < 0)
-                        return usage_error(vn, "invalid --threads '%s' (expected 0..256)", optarg);
-                return 0;
+
         case ARG_CANDIDATES:
                 arg_candidates = optarg;
                 return 0;

@@ -51,7 +51,7 @@ extern const char *arg_camera, *arg_effects, *arg_candidates; /* model */
 extern const char *arg_params;                              /* model create: "name=value,..." */
 extern const char *arg_gt;                                  /* model fit: "proxy" or "truth" */
 extern const char *arg_scenes, *arg_val_scenes;             /* model: "ID,ID,..." */
-extern int64_t arg_size, arg_epochs, arg_patience, arg_batch, arg_seed, arg_threads;  /* train; -1: not given */
+extern int64_t arg_size, arg_epochs, arg_patience, arg_batch, arg_seed;  /* train; -1: not given */
 extern const char *arg_kind, *arg_name, *arg_config;
 extern int64_t arg_samples, arg_max_pixels;    /* model; -1: not given */
 

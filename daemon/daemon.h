@@ -25,6 +25,8 @@ typedef struct rsd_options {
         size_t client_queue_limit;
         int max_clients;
         uint64_t db_max_bytes;       /* 0 = no cap */
+        int job_workers;             /* 0: the default (2) */
+        int max_training_jobs;       /* -1: the default (1); 0: no limit */
         bool verbose;
 } rsd_options;
 

@@ -15,6 +15,7 @@
 #include "daemon/daemon.h"
 #include "daemon/jobs/jobs.h"
 #include "daemon/model/model_jobs.h"
+#include "daemon/nn/nn.h"
 #include "daemon/vae/vae_train.h"
 #include "daemon/noise/effects.h"
 #include "daemon/notify.h"
@@ -51,6 +52,8 @@ static void help(void) {
                "                           output queued per client before a client that does not read\n"
                "                           its events is disconnected (default 67108864)\n"
                "  --max-clients N          concurrent connections (default 64)\n"
+               "  --job-workers N          background jobs that run at once (default 2, 1..16)\n"
+               "  --max-training-jobs N    of them, training jobs (default 1; 0: no limit)\n"
                "  -v, --verbose            debug logging\n"
                "  --list-methods           print the JSON-RPC methods and exit\n"
                "  -h, --help               this help\n"
@@ -102,7 +105,7 @@ enum {
         ARG_SOCKET = 0x100, ARG_DB, ARG_DB_MAX, ARG_CAMERA, ARG_MAX_LINE, ARG_QUEUE_LIMIT, ARG_MAX_CLIENTS,
         ARG_LIST_METHODS, ARG_VERSION, ARG_SIM_MODEL, ARG_SIM_SEED, ARG_SIM_WIDTH, ARG_SIM_HEIGHT,
         ARG_SIM_FPS, ARG_SIM_SCENE_PER_REC, ARG_SIM_DISTURB, ARG_SIM_REPLUG,
-        ARG_SIM_EFFECTS, ARG_SIM_EFFECT_PARAMS, ARG_LIST_EFFECTS,
+        ARG_SIM_EFFECTS, ARG_SIM_EFFECT_PARAMS, ARG_LIST_EFFECTS, ARG_JOB_WORKERS, ARG_MAX_TRAINING,
 };
 
 static int parse_size(const char *s, const char *opt, unsigned long long min, unsigned long long max,
@@ -128,6 +131,8 @@ static int parse_args(int argc, char **argv, rsd_options *o) {
                 {"max-line", required_argument, NULL, ARG_MAX_LINE},
                 {"client-queue-limit", required_argument, NULL, ARG_QUEUE_LIMIT},
                 {"max-clients", required_argument, NULL, ARG_MAX_CLIENTS},
+                {"job-workers", required_argument, NULL, ARG_JOB_WORKERS},
+                {"max-training-jobs", required_argument, NULL, ARG_MAX_TRAINING},
                 {"verbose", no_argument, NULL, 'v'},
                 {"list-methods", no_argument, NULL, ARG_LIST_METHODS},
                 {"help", no_argument, NULL, 'h'},
@@ -164,6 +169,14 @@ static int parse_args(int argc, char **argv, rsd_options *o) {
                 case ARG_DB_MAX:
                         if (parse_size(optarg, "--db-max-bytes", 65536, 1ull << 50, &v) < 0) return -EINVAL;
                         o->db_max_bytes = v;
+                        break;
+                case ARG_JOB_WORKERS:
+                        if (parse_size(optarg, "--job-workers", 1, 16, &v) < 0) return -EINVAL;
+                        o->job_workers = (int)v;
+                        break;
+                case ARG_MAX_TRAINING:
+                        if (parse_size(optarg, "--max-training-jobs", 0, 16, &v) < 0) return -EINVAL;
+                        o->max_training_jobs = (int)v;
                         break;
                 case ARG_MAX_LINE:
                         if (parse_size(optarg, "--max-line", 1024, 1ull << 31, &v) < 0) return -EINVAL;
@@ -438,6 +451,7 @@ int main(int argc, char **argv) {
         d->opt.max_line = 16u << 20;
         d->opt.client_queue_limit = 64u << 20;
         d->opt.max_clients = 64;
+        d->opt.max_training_jobs = -1;
         int k = parse_args(argc, argv, &d->opt);
         if (k <= 0)
                 return k < 0 ? 2 : 0;
@@ -466,15 +480,25 @@ int main(int argc, char **argv) {
         else if (k < 0)
                 log_warning_errno(k, "cannot check for interrupted scenes: %m, ignoring");
 
+        /* what people wait for first: scenes become usable, then models; training last */
         static const rsd_job_kind job_kinds[] = {
-                {"import", rsd_import_run},
-                {"process", rsd_process_run},
-                {"model_fit", rsd_model_fit_run},
-                {"model_compare", rsd_model_compare_run},
-                {"model_diagnose", rsd_model_diagnose_run},
-                {"vae_train", rsd_vae_train_run, .resumable = true},
+                {"import", rsd_import_run, .priority = 20},
+                {"process", rsd_process_run, .priority = 20},
+                {"model_fit", rsd_model_fit_run, .priority = 10},
+                {"model_compare", rsd_model_compare_run, .priority = 10},
+                {"model_diagnose", rsd_model_diagnose_run, .priority = 10},
+                {"vae_train", rsd_vae_train_run, .resumable = true, .group = RSD_JOB_GROUP_TRAINING},
         };
-        if (rsd_jobs_new(d, job_kinds, RSD_ARRAY_SIZE(job_kinds), &d->jobs) < 0)
+        /* the network's threads (daemon/nn): every core, below the loop's priority; set once,
+         * before any job computes */
+        rsd_nn_set_threads(0);
+        rsd_jobs_config jc;
+        rsd_jobs_config_init(&jc);
+        if (d->opt.job_workers > 0)
+                jc.workers = d->opt.job_workers;
+        if (d->opt.max_training_jobs >= 0)
+                jc.group_limit[RSD_JOB_GROUP_TRAINING] = d->opt.max_training_jobs;
+        if (rsd_jobs_new(d, job_kinds, RSD_ARRAY_SIZE(job_kinds), &jc, &d->jobs) < 0)
                 goto out;
 
         if (camera_open(d) < 0)

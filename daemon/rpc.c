@@ -1006,8 +1006,8 @@ static const rsd_method methods[] = {
         {"model.result",     rsd_rpc_model_result,  {"name", "kind", "version", "maps"}},
         {"model.weights",    rsd_rpc_model_weights, {"name", "version", "offset", "max_bytes"}},
         {"train.start",      rsd_rpc_train_start,   {"kind", "name", "scenes", "label", "val_scenes", "size", "epochs",
-                                                     "patience", "batch", "seed", "samples", "val_frames", "threads",
-                                                     "gt", "config"}},
+                                                     "patience", "batch", "seed", "samples", "val_frames", "gt",
+                                                     "config"}},
 };
 
 const char *rsd_rpc_method_name(int i) {

@@ -12,6 +12,7 @@
 #define PROGRESS_INTERVAL_USEC 100000
 #define PROGRESS_DB_INTERVAL_USEC 1000000
 #define MAX_QUEUED 10000   /* a limit on what clients can pile up */
+#define MAX_WORKERS 16
 
 typedef struct job_event {
         struct job_event *next;
@@ -20,27 +21,43 @@ typedef struct job_event {
         cJSON *params;
 } job_event;
 
+typedef struct queued_job {
+        int64_t id;
+        const rsd_job_kind *kind;
+} queued_job;
+
+/* One worker thread with its own database connection. */
+typedef struct worker_slot {
+        rsd_jobs *j;
+        uv_thread_t thread;
+        bool started;
+        rsd_store *store;
+        /* under the jobs' lock */
+        int64_t running_id;             /* 0: idle */
+        const rsd_job_kind *kind;
+        bool cancel;
+} worker_slot;
+
 struct rsd_jobs {
         rsd_daemon *d;
         const rsd_job_kind *kinds;
         int n_kinds;
-        uv_thread_t thread;
+        rsd_jobs_config cfg;
         uv_mutex_t lock;
         uv_cond_t cond;
         uv_async_t async;
-        bool thread_started, stop;
+        bool stop;
+        int n_workers;
+        worker_slot workers[MAX_WORKERS];
         /* under lock */
-        int64_t *queue;
+        queued_job *queue;
         int qlen, qcap;
-        int64_t running_id;
-        bool cancel_running;
         job_event *ev_head, *ev_tail;
-        /* the worker's own connection */
-        rsd_store *wstore;
 };
 
 struct rsd_job_ctx {
         rsd_jobs *j;
+        worker_slot *w;
         int64_t id;
         cJSON *params;
         cJSON *result;
@@ -225,13 +242,13 @@ int rsd_jobs_list_json(rsd_jobs *j, const char *state, int limit, cJSON **ret) {
 
 /* ---- for run functions ---- */
 
-rsd_store *rsd_job_store(rsd_job_ctx *c) { return c->j->wstore; }
+rsd_store *rsd_job_store(rsd_job_ctx *c) { return c->w->store; }
 const cJSON *rsd_job_params(rsd_job_ctx *c) { return c->params; }
 int64_t rsd_job_id(rsd_job_ctx *c) { return c->id; }
 
 bool rsd_job_cancelled(rsd_job_ctx *c) {
         uv_mutex_lock(&c->j->lock);
-        bool r = c->j->cancel_running;
+        bool r = c->w->cancel;
         uv_mutex_unlock(&c->j->lock);
         return r;
 }
@@ -252,7 +269,7 @@ void rsd_job_progress_detail(rsd_job_ctx *c, double fraction, const char *stage,
         c->last_progress = now;
         if (force || now - c->last_progress_db >= PROGRESS_DB_INTERVAL_USEC) {
                 c->last_progress_db = now;
-                save_progress(c->j->wstore, c->id, fraction, stage);
+                save_progress(c->w->store, c->id, fraction, stage);
         }
         cJSON *p = cJSON_CreateObject();
         cJSON_AddNumberToObject(p, "job_id", (double)c->id);
@@ -314,9 +331,10 @@ static const rsd_job_kind *find_kind(rsd_jobs *j, const char *name) {
         return NULL;
 }
 
-static void run_one(rsd_jobs *j, int64_t id) {
-        rsd_job_ctx c = {.j = j, .id = id};
-        rsd_store *s = j->wstore;
+static void run_one(worker_slot *w, int64_t id) {
+        rsd_jobs *j = w->j;
+        rsd_job_ctx c = {.j = j, .w = w, .id = id};
+        rsd_store *s = w->store;
         sqlite3_stmt *st;
         const rsd_job_kind *kind = NULL;
         if (sqlite3_prepare_v2(rsd_store_db(s), "SELECT kind, params FROM jobs WHERE id = ?1 AND state = 'queued'",
@@ -331,10 +349,6 @@ static void run_one(rsd_jobs *j, int64_t id) {
         }
         if (!kind) {
                 log_warning("job %lld: unknown kind or no longer queued, skipping", (long long)id);
-                uv_mutex_lock(&j->lock);
-                j->running_id = 0;
-                j->cancel_running = false;
-                uv_mutex_unlock(&j->lock);
                 if (c.kind[0]) {   /* a row of a kind this rsdd does not know */
                         set_state(s, id, "failed", "unknown job kind", NULL, false, true);
                         push_event(j, RSD_TOPIC_JOB, "job.state",
@@ -350,10 +364,8 @@ static void run_one(rsd_jobs *j, int64_t id) {
         int r = kind->run(&c);
 
         uv_mutex_lock(&j->lock);
-        bool cancelled = j->cancel_running;
+        bool cancelled = w->cancel;
         bool stopping = j->stop;
-        j->running_id = 0;
-        j->cancel_running = false;
         uv_mutex_unlock(&j->lock);
         const char *state;
         if (r == 0) {
@@ -391,36 +403,66 @@ static void run_one(rsd_jobs *j, int64_t id) {
         cJSON_Delete(c.params);
 }
 
-static void worker(void *arg) {
-        rsd_jobs *j = arg;
-        for (;;) {
-                uv_mutex_lock(&j->lock);
-                while (!j->stop && j->qlen == 0)
-                        uv_cond_wait(&j->cond, &j->lock);
-                if (j->stop) {
-                        uv_mutex_unlock(&j->lock);
-                        break;
-                }
-                int64_t id = j->queue[0];
-                memmove(j->queue, j->queue + 1, (size_t)(j->qlen - 1) * sizeof(int64_t));
-                j->qlen--;
-                j->running_id = id;
-                j->cancel_running = false;
-                uv_mutex_unlock(&j->lock);
-                run_one(j, id);
+/* The running jobs of a group, under the lock. */
+static int group_running(rsd_jobs *j, int group) {
+        int n = 0;
+        for (int i = 0; i < j->n_workers; i++)
+                n += j->workers[i].running_id && j->workers[i].kind && j->workers[i].kind->group == group;
+        return n;
+}
+
+/* The next job to run: the highest priority first, then the oldest, among those whose group
+ * has room. -1 when none can start now. Under the lock. */
+static int pick(rsd_jobs *j) {
+        int best = -1;
+        for (int i = 0; i < j->qlen; i++) {
+                const rsd_job_kind *k = j->queue[i].kind;
+                int g = k ? k->group : 0;
+                if (g > 0 && g < RSD_JOB_GROUPS && j->cfg.group_limit[g] > 0 && group_running(j, g) >= j->cfg.group_limit[g])
+                        continue;
+                if (best < 0 || (k ? k->priority : 0) > (j->queue[best].kind ? j->queue[best].kind->priority : 0))
+                        best = i;
         }
+        return best;
+}
+
+static void worker(void *arg) {
+        worker_slot *w = arg;
+        rsd_jobs *j = w->j;
+        uv_mutex_lock(&j->lock);
+        for (;;) {
+                int i;
+                while (!j->stop && (i = pick(j)) < 0)
+                        uv_cond_wait(&j->cond, &j->lock);
+                if (j->stop)
+                        break;
+                int64_t id = j->queue[i].id;
+                w->kind = j->queue[i].kind;
+                memmove(j->queue + i, j->queue + i + 1, (size_t)(j->qlen - i - 1) * sizeof(*j->queue));
+                j->qlen--;
+                w->running_id = id;
+                w->cancel = false;
+                uv_mutex_unlock(&j->lock);
+                run_one(w, id);
+                uv_mutex_lock(&j->lock);
+                w->running_id = 0;
+                w->kind = NULL;
+                w->cancel = false;
+                uv_cond_broadcast(&j->cond);    /* a group may have room again */
+        }
+        uv_mutex_unlock(&j->lock);
 }
 
 /* ---- the loop side ---- */
 
-static int enqueue(rsd_jobs *j, int64_t id) {
+static int enqueue(rsd_jobs *j, int64_t id, const rsd_job_kind *kind) {
         uv_mutex_lock(&j->lock);
         int r = 0;
         if (j->qlen >= MAX_QUEUED) {
                 r = -ENOBUFS;
         } else if (j->qlen == j->qcap) {
                 int cap = j->qcap ? j->qcap * 2 : 16;
-                int64_t *q = realloc(j->queue, (size_t)cap * sizeof(*q));
+                queued_job *q = realloc(j->queue, (size_t)cap * sizeof(*q));
                 if (!q)
                         r = -ENOMEM;
                 else {
@@ -429,8 +471,8 @@ static int enqueue(rsd_jobs *j, int64_t id) {
                 }
         }
         if (r == 0) {
-                j->queue[j->qlen++] = id;
-                uv_cond_signal(&j->cond);
+                j->queue[j->qlen++] = (queued_job) {id, kind};
+                uv_cond_broadcast(&j->cond);    /* the idle worker that can take it may be any */
         }
         uv_mutex_unlock(&j->lock);
         return r;
@@ -473,14 +515,16 @@ static int recover(rsd_jobs *j) {
         int n = sqlite3_changes(rsd_store_db(s));
         if (n > 0)
                 log_warning("%d job(s) were interrupted by an earlier stop and are now marked failed", n);
-        rc = sqlite3_prepare_v2(rsd_store_db(s), "SELECT id FROM jobs WHERE state = 'queued' ORDER BY id", -1, &st, NULL);
+        rc = sqlite3_prepare_v2(rsd_store_db(s), "SELECT id, kind FROM jobs WHERE state = 'queued' ORDER BY id", -1, &st,
+                                NULL);
         if (rc != SQLITE_OK)
                 return rsd_store_fail(s, rc);
         int64_t dropped[64];
         int n_dropped = 0;
         while (sqlite3_step(st) == SQLITE_ROW) {
                 int64_t id = sqlite3_column_int64(st, 0);
-                if (enqueue(j, id) < 0 && n_dropped < (int)RSD_ARRAY_SIZE(dropped))
+                if (enqueue(j, id, find_kind(j, (const char *)sqlite3_column_text(st, 1))) < 0 &&
+                    n_dropped < (int)RSD_ARRAY_SIZE(dropped))
                         dropped[n_dropped++] = id;
         }
         sqlite3_finalize(st);
@@ -490,18 +534,37 @@ static int recover(rsd_jobs *j) {
         return 0;
 }
 
-int rsd_jobs_new(rsd_daemon *d, const rsd_job_kind *kinds, int n_kinds, rsd_jobs **ret) {
+void rsd_jobs_config_init(rsd_jobs_config *c) {
+        memset(c, 0, sizeof(*c));
+        c->workers = 2;
+        c->group_limit[RSD_JOB_GROUP_TRAINING] = 1;
+}
+
+int rsd_jobs_new(rsd_daemon *d, const rsd_job_kind *kinds, int n_kinds, const rsd_jobs_config *cfg, rsd_jobs **ret) {
         rsd_jobs *j = calloc(1, sizeof(*j));
         if (!j)
                 return -ENOMEM;
         j->d = d;
         j->kinds = kinds;
         j->n_kinds = n_kinds;
-        char *err = NULL;
-        int k = rsd_store_open(rsd_store_path(d->store), rsd_migrations, rsd_migrations_count, &j->wstore, &err);
-        if (k < 0) {
-                log_error("jobs: cannot open the database for the worker: %s", err ? err : strerror(-k));
+        if (cfg)
+                j->cfg = *cfg;
+        else
+                rsd_jobs_config_init(&j->cfg);
+        j->n_workers = RSD_CLAMP(j->cfg.workers, 1, MAX_WORKERS);
+        int k = 0;
+        for (int i = 0; i < j->n_workers && k == 0; i++) {
+                char *err = NULL;
+                j->workers[i].j = j;
+                k = rsd_store_open(rsd_store_path(d->store), rsd_migrations, rsd_migrations_count, &j->workers[i].store,
+                                   &err);
+                if (k < 0)
+                        log_error("jobs: cannot open the database for a worker: %s", err ? err : strerror(-k));
                 free(err);
+        }
+        if (k < 0) {
+                for (int i = 0; i < j->n_workers; i++)
+                        rsd_store_close(j->workers[i].store);
                 free(j);
                 return k;
         }
@@ -511,19 +574,22 @@ int rsd_jobs_new(rsd_daemon *d, const rsd_job_kind *kinds, int n_kinds, rsd_jobs
         j->async.data = j;
         if ((k = recover(j)) < 0)
                 log_warning_errno(k, "jobs: cannot recover earlier jobs: %m, ignoring");
-        k = uv_thread_create(&j->thread, worker, j);
-        if (k < 0) {
-                rsd_jobs_free(j);
-                return k;
+        for (int i = 0; i < j->n_workers; i++) {
+                k = uv_thread_create(&j->workers[i].thread, worker, &j->workers[i]);
+                if (k < 0) {
+                        rsd_jobs_free(j);
+                        return k;
+                }
+                j->workers[i].started = true;
         }
-        j->thread_started = true;
         *ret = j;
         return 0;
 }
 
 static void on_async_closed(uv_handle_t *h) {
         rsd_jobs *j = h->data;
-        rsd_store_close(j->wstore);
+        for (int i = 0; i < j->n_workers; i++)
+                rsd_store_close(j->workers[i].store);
         uv_mutex_destroy(&j->lock);
         uv_cond_destroy(&j->cond);
         free(j->queue);
@@ -535,13 +601,15 @@ void rsd_jobs_free(rsd_jobs *j) {
                 return;
         uv_mutex_lock(&j->lock);
         j->stop = true;
-        if (j->running_id)
-                j->cancel_running = true;
+        for (int i = 0; i < j->n_workers; i++)
+                if (j->workers[i].running_id)
+                        j->workers[i].cancel = true;
         uv_cond_broadcast(&j->cond);
         uv_mutex_unlock(&j->lock);
-        if (j->thread_started)
-                uv_thread_join(&j->thread);
-        on_async(&j->async);   /* deliver what the worker said last */
+        for (int i = 0; i < j->n_workers; i++)
+                if (j->workers[i].started)
+                        uv_thread_join(&j->workers[i].thread);
+        on_async(&j->async);   /* deliver what the workers said last */
         uv_close((uv_handle_t *)&j->async, on_async_closed);
 }
 
@@ -577,7 +645,7 @@ int rsd_jobs_submit(rsd_jobs *j, const char *kind, cJSON *params, int64_t scene_
         if (rc != SQLITE_DONE)
                 return rsd_store_fail(s, rc);
         int64_t id = sqlite3_last_insert_rowid(rsd_store_db(s));
-        int k = enqueue(j, id);
+        int k = enqueue(j, id, find_kind(j, kind));
         if (k < 0) {
                 set_state(s, id, "failed", "too many queued jobs", NULL, false, true);
                 return k;
@@ -592,16 +660,17 @@ int rsd_jobs_cancel(rsd_jobs *j, int64_t id) {
         uv_mutex_lock(&j->lock);
         int found = 0;
         for (int i = 0; i < j->qlen; i++)
-                if (j->queue[i] == id) {
-                        memmove(j->queue + i, j->queue + i + 1, (size_t)(j->qlen - i - 1) * sizeof(int64_t));
+                if (j->queue[i].id == id) {
+                        memmove(j->queue + i, j->queue + i + 1, (size_t)(j->qlen - i - 1) * sizeof(*j->queue));
                         j->qlen--;
                         found = 1;
                         break;
                 }
-        if (!found && j->running_id == id) {
-                j->cancel_running = true;
-                found = 2;
-        }
+        for (int i = 0; !found && i < j->n_workers; i++)
+                if (j->workers[i].running_id == id) {
+                        j->workers[i].cancel = true;
+                        found = 2;
+                }
         uv_mutex_unlock(&j->lock);
         if (found == 2)
                 return 0;   /* the worker records the end when the job notices */
@@ -626,7 +695,9 @@ int rsd_jobs_cancel(rsd_jobs *j, int64_t id) {
 
 int rsd_jobs_running(rsd_jobs *j) {
         uv_mutex_lock(&j->lock);
-        int n = j->running_id ? 1 : 0;
+        int n = 0;
+        for (int i = 0; i < j->n_workers; i++)
+                n += j->workers[i].running_id != 0;
         uv_mutex_unlock(&j->lock);
         return n;
 }

@@ -1,8 +1,12 @@
-/* Background jobs: a persistent queue in SQLite and one worker thread that runs them.
+/* Background jobs: a persistent queue in SQLite and a few worker threads that run them.
  *
- * The loop thread submits and cancels; the worker runs one job at a time with its own
+ * The loop thread submits and cancels; each worker runs one job at a time with its own
  * database connection, reports progress and notifications back to the loop through
- * uv_async (the loop sends them to clients), and records the outcome. A job found
+ * uv_async (the loop sends them to clients), and records the outcome. A worker takes the
+ * queued job of the highest priority (then the oldest) whose group has room: a group (e.g.
+ * training) runs at most group_limit[g] jobs at once, so a long training never holds back a
+ * consolidation. Jobs that compute hard (training) run their threads at a lower priority,
+ * so the loop and the recorder come first and 2 workers on 2 cores do not starve them. A job found
  * 'running' at start-up was interrupted: it is marked failed, unless its kind is resumable
  * (training checkpoints its state), then it is queued again; 'queued' ones run again. A
  * resumable job interrupted by a clean stop is queued again too.
@@ -21,13 +25,28 @@ typedef struct rsd_job_ctx rsd_job_ctx;
  * negative errno after rsd_job_fail (-ECANCELED when it noticed a cancel). */
 typedef int (*rsd_job_run_fn)(rsd_job_ctx *ctx);
 
+enum {
+        RSD_JOB_GROUP_NONE = 0,
+        RSD_JOB_GROUP_TRAINING = 1,     /* vae_train */
+        RSD_JOB_GROUPS = 4,
+};
+
 typedef struct rsd_job_kind {
         const char *name;
         rsd_job_run_fn run;
         bool resumable;         /* run() picks up its own checkpoint when it runs again */
+        int priority;           /* higher runs first; 0 default */
+        int group;              /* RSD_JOB_GROUP_*: limited together */
 } rsd_job_kind;
 
-int rsd_jobs_new(rsd_daemon *d, const rsd_job_kind *kinds, int n_kinds, rsd_jobs **ret);
+typedef struct rsd_jobs_config {
+        int workers;                    /* worker threads, 2 */
+        int group_limit[RSD_JOB_GROUPS];/* 0: no limit; training 1 */
+} rsd_jobs_config;
+
+void rsd_jobs_config_init(rsd_jobs_config *c);
+/* cfg NULL: the defaults. */
+int rsd_jobs_new(rsd_daemon *d, const rsd_job_kind *kinds, int n_kinds, const rsd_jobs_config *cfg, rsd_jobs **ret);
 /* Cancels the running job, waits for the worker, frees. NULL-safe. */
 void rsd_jobs_free(rsd_jobs *j);
 /* Queues a job; takes params. */

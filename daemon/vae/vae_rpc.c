@@ -17,7 +17,6 @@ typedef struct int_param {
 static const int_param int_params[] = {
         {"size", 32, 1024},     {"epochs", 1, 1000000}, {"patience", 1, 1000000}, {"batch", 1, 256},
         {"seed", 0, INT64_C(9007199254740991)},     {"samples", 2, 256},    {"val_frames", 1, 1000000},
-        {"threads", 0, 256},
 };
 
 int rsd_rpc_train_start(rsd_daemon *d, rsd_client *c, const cJSON *params, rsd_reply *r) {

@@ -15,7 +15,6 @@
 #include "common/util.h"
 #include "daemon/model/model_jobs.h"
 #include "daemon/model/model_store.h"
-#include "daemon/nn/nn.h"
 #include "daemon/vae/vae_data.h"
 
 #define DEFAULT_EPOCHS 200
@@ -288,7 +287,6 @@ int rsd_vae_train_run(rsd_job_ctx *c) {
         uint64_t seed = (uint64_t)num(p, "seed", 1);
         rsd_noise_gt gt = strcmp(cJSON_GetStringValue(cJSON_GetObjectItemCaseSensitive(p, "gt")) ?: "proxy", "truth")
                                   == 0 ? RSD_NOISE_GT_TRUTH : RSD_NOISE_GT_PROXY;
-        rsd_nn_set_threads((int)num(p, "threads", 0));
         /* background work: the loop and the recorder's encoders go first (the thread's own
          * nice value; restored at the end, the worker runs other jobs too) */
         pid_t tid = (pid_t)syscall(SYS_gettid);

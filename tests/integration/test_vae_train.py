@@ -229,6 +229,16 @@ class VaeTrain(rsdtest.RsdTestCase):
         self.assertEqual(scene["frames_dropped"], 0, scene)
         self.assertEqual(scene["frames_stored"], 30, scene)
         self.assertIn(c.call("job.get", {"id": job})["state"], ("running",))
+        # the scheduler: a second training waits for the first (one at a time by default),
+        # while consolidation runs next to it on the other worker
+        job2 = c.call("train.start", {"kind": "vae", "label": "r", "size": SIZE, "config": TINY, "epochs": 1,
+                                      "name": "second"})["job_id"]
+        proc = c.call("scene.process", {"id": sid})["job_id"]
+        end = noiseloop.wait_job(c, proc)
+        self.assertEqual(end["state"], "done", end)
+        self.assertEqual(c.call("job.get", {"id": job})["state"], "running")
+        self.assertEqual(c.call("job.get", {"id": job2})["state"], "queued")
+        self.assertCtl(d.rsdctl("job", "cancel", str(job2)))
         self.assertCtl(d.rsdctl("job", "cancel", str(job)))
         end = noiseloop.wait_job(c, job)
         self.assertEqual(end["state"], "cancelled", end)
