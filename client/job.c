@@ -203,6 +203,8 @@ int wait_job(rpc_client *c, int64_t id, const char *title, job_sigint on_sigint,
                         double elapsed = (double)(rsd_now_usec() - t_run) / 1e6, eta = -1;
                         if (fraction >= 0.05 && fraction < 1 && elapsed >= 0.5)
                                 eta = elapsed * (1 - fraction) / fraction;
+                        /* a job that knows better (training: its own rate, also after a resume) */
+                        json_num(pa, "eta_s", &eta);
                         progress_update_fraction(&p, fraction, detail, eta);
                 } else if (strcmp(m->method, "job.state") == 0) {
                         const char *st = json_str(pa, "state");

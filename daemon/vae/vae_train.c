@@ -231,17 +231,6 @@ static int validate(rsd_vae *v, const rsd_vae_dataset *val, int max_frames, uint
         return k;
 }
 
-static void format_eta(double s, char *buf, size_t n) {
-        if (!isfinite(s) || s < 0)
-                snprintf(buf, n, "?");
-        else if (s < 120)
-                snprintf(buf, n, "%.0f s", s);
-        else if (s < 7200)
-                snprintf(buf, n, "%.0f min", s / 60);
-        else
-                snprintf(buf, n, "%.1f h", s / 3600);
-}
-
 /* The recorder needs both cores and the disk: wait while a recording runs (polled between
  * batches, before validation and before each checkpoint). */
 static void yield_to_recording(rsd_job_ctx *c, double fraction) {
@@ -444,12 +433,11 @@ int rsd_vae_train_run(rsd_job_ctx *c) {
                         double per_epoch = run_epochs ? (now - run_start) / (run_epochs + (double)(b + 1) / batches)
                                                       : (now - t_epoch) * batches / (b + 1);
                         double eta = per_epoch * (max_epochs - epoch - (double)(b + 1) / batches);
-                        char stage[200], etas[32], bests[48] = "";
-                        format_eta(eta, etas, sizeof(etas));
+                        char stage[200], bests[48] = "";
                         if (isfinite(ts.best_val))
                                 snprintf(bests, sizeof(bests), ", best val %.5f", ts.best_val);
-                        snprintf(stage, sizeof(stage), "epoch %d/%d, batch %d/%d, loss %.5f%s, ETA %s", epoch + 1,
-                                 max_epochs, b + 1, batches, tl.total / tl.n, bests, etas);
+                        snprintf(stage, sizeof(stage), "epoch %d/%d, batch %d/%d, loss %.5f%s", epoch + 1,
+                                 max_epochs, b + 1, batches, tl.total / tl.n, bests);
                         cJSON *det = cJSON_CreateObject();
                         cJSON_AddNumberToObject(det, "epoch", epoch + 1);
                         cJSON_AddNumberToObject(det, "epochs", max_epochs);
