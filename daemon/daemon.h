@@ -32,6 +32,7 @@ typedef struct rsd_options {
 
 typedef struct rsd_recorder rsd_recorder;
 typedef struct rsd_jobs rsd_jobs;
+typedef struct rsd_augment rsd_augment;
 
 typedef struct rsd_daemon {
         uv_loop_t *loop;
@@ -43,6 +44,7 @@ typedef struct rsd_daemon {
         rsd_recorder *recorder;      /* the recording in progress, or NULL */
         int recording_active;        /* recorder != NULL, for other threads (__atomic) */
         rsd_jobs *jobs;              /* background jobs (import, processing) */
+        rsd_augment *augment;        /* online augmentation streams */
         double started_wall;
         uint64_t started_usec;
         bool stopping;

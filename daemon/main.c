@@ -15,6 +15,7 @@
 #include "daemon/daemon.h"
 #include "daemon/jobs/jobs.h"
 #include "daemon/model/model_jobs.h"
+#include "daemon/augment/augment.h"
 #include "daemon/nn/nn.h"
 #include "daemon/vae/vae_train.h"
 #include "daemon/noise/effects.h"
@@ -383,6 +384,11 @@ static int camera_open(rsd_daemon *d) {
 
 static void on_handle_closed(uv_handle_t *h) {}
 
+static void on_client_closed(rsd_client *c, void *user) {
+        rsd_daemon *d = user;
+        rsd_augment_client_closed(d->augment, c);   /* NULL-safe: after the stop there is none */
+}
+
 static void shutdown_daemon(rsd_main *m, const char *why) {
         rsd_daemon *d = &m->d;
         if (d->stopping)
@@ -398,6 +404,8 @@ static void shutdown_daemon(rsd_main *m, const char *why) {
         d->camera = NULL;
         rsd_jobs_free(d->jobs);   /* a running job is stopped and marked failed */
         d->jobs = NULL;
+        rsd_augment_free(d->augment);
+        d->augment = NULL;
         uv_close((uv_handle_t *)&m->sigterm, on_handle_closed);
         uv_close((uv_handle_t *)&m->sigint, on_handle_closed);
         if (m->watchdog_on)
@@ -501,12 +509,15 @@ int main(int argc, char **argv) {
         if (rsd_jobs_new(d, job_kinds, RSD_ARRAY_SIZE(job_kinds), &jc, &d->jobs) < 0)
                 goto out;
 
+        if (rsd_augment_new(d, &d->augment) < 0)
+                goto out;
         if (camera_open(d) < 0)
                 goto out;
 
         rsd_server_config cfg = {
                 .max_line = d->opt.max_line, .client_queue_limit = d->opt.client_queue_limit,
                 .max_clients = d->opt.max_clients, .dispatch = rsd_rpc_dispatch, .user = d,
+                .client_closed = on_client_closed,
         };
         if (rsd_server_new(d->loop, &cfg, &d->server) < 0 || listen_socket(d) < 0)
                 goto out;
@@ -535,6 +546,8 @@ out:
                         rsd_server_close(d->server);
                 rsd_camera_destroy(d->camera);
                 rsd_jobs_free(d->jobs);
+                rsd_augment_free(d->augment);
+                d->augment = NULL;
                 uv_run(d->loop, UV_RUN_DEFAULT);
         }
         rsd_store_close(d->store);

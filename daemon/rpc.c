@@ -15,6 +15,7 @@
 #include "daemon/jobs/jobs.h"
 #include "daemon/model/model_rpc.h"
 #include "daemon/vae/vae_rpc.h"
+#include "daemon/augment/augment.h"
 #include "daemon/scene/process.h"
 #include "daemon/scene/recorder.h"
 #include "daemon/scene/render.h"
@@ -1005,6 +1006,10 @@ static const rsd_method methods[] = {
         {"model.diagnose",   rsd_rpc_model_diagnose, {"name", "version", "candidates", "max_pixels", "gt"}},
         {"model.result",     rsd_rpc_model_result,  {"name", "kind", "version", "maps"}},
         {"model.weights",    rsd_rpc_model_weights, {"name", "version", "offset", "max_bytes"}},
+        {"augment.open",     rsd_rpc_augment_open,  {"generator", "scenes", "label", "gt", "batch", "width", "height",
+                                                     "seed", "rank", "world", "lookahead"}},
+        {"augment.next",     rsd_rpc_augment_next,  {"stream"}},
+        {"augment.close",    rsd_rpc_augment_close, {"stream"}},
         {"train.start",      rsd_rpc_train_start,   {"kind", "name", "scenes", "label", "val_scenes", "size", "epochs",
                                                      "patience", "batch", "seed", "samples", "val_frames", "gt",
                                                      "config"}},

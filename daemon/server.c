@@ -27,6 +27,13 @@ struct rsd_client {
         size_t queued;                /* output bytes handed to uv_write and not yet written */
         unsigned topics;
         bool reading, closing, close_after_write, resuming;
+        int refs;                     /* deferred answers that point here */
+        bool dead;                    /* closed, kept only for those */
+};
+
+struct rsd_deferred {
+        rsd_client *client;
+        cJSON *id;
 };
 
 struct rsd_server {
@@ -100,6 +107,8 @@ void rsd_reply_done(rsd_reply *r) {
 static void client_on_close(uv_handle_t *h) {
         rsd_client *c = (rsd_client *)h;
         rsd_server *s = c->server;
+        if (s->cfg.client_closed)
+                s->cfg.client_closed(c, s->cfg.user);
         if (c->prev)
                 c->prev->next = c->next;
         else
@@ -109,8 +118,12 @@ static void client_on_close(uv_handle_t *h) {
         s->n_clients--;
         rsd_line_reader_free(&c->reader);
         free(c->readbuf);
+        c->readbuf = NULL;
         log_debug("client %u: closed", c->id);
-        free(c);
+        c->dead = true;
+        c->server = NULL;
+        if (c->refs == 0)
+                free(c);
         if (s->closed && !s->clients && !s->listener_open)
                 free(s);
 }
@@ -218,12 +231,70 @@ static void client_send_error(rsd_client *c, const cJSON *id, int code, const ch
         cJSON_Delete(m);
 }
 
+/* Answers request id on c with r (result and attachments, or its error); takes r's contents. */
+static void send_reply(rsd_client *c, const cJSON *id, rsd_reply *r) {
+        cJSON *msg;
+        if (r->error_code) {
+                msg = rsd_msg_error(id, r->error_code, r->error_message, NULL);
+                rsd_reply_done(r);
+                client_send_json(c, msg, NULL, 0, false);
+        } else {
+                cJSON *result = r->result ? r->result : cJSON_CreateObject();
+                r->result = NULL;
+                if (r->n_atts && result)
+                        rsd_msg_add_attachments(result, r->atts, r->n_atts);
+                msg = rsd_msg_result(id, result);
+                /* ownership of the attachment buffers passes to the write */
+                client_send_json(c, msg, r->atts, r->n_atts, false);
+                r->n_atts = 0;
+                rsd_reply_done(r);
+        }
+        cJSON_Delete(msg);
+}
+
+rsd_deferred *rsd_reply_defer(rsd_reply *r) {
+        if (!r->client || !r->id)
+                return NULL;
+        rsd_deferred *t = calloc(1, sizeof(*t));
+        if (!t || !(t->id = cJSON_Duplicate(r->id, 1))) {
+                free(t);
+                return NULL;
+        }
+        t->client = r->client;
+        t->client->refs++;
+        r->deferred = true;
+        return t;
+}
+
+bool rsd_deferred_client_gone(const rsd_deferred *t) {
+        return t->client->dead || t->client->closing;
+}
+
+void rsd_deferred_drop(rsd_deferred *t) {
+        if (!t)
+                return;
+        rsd_client *c = t->client;
+        cJSON_Delete(t->id);
+        free(t);
+        if (--c->refs == 0 && c->dead)
+                free(c);
+}
+
+void rsd_deferred_send(rsd_deferred *t, rsd_reply *r) {
+        if (!rsd_deferred_client_gone(t))
+                send_reply(t->client, t->id, r);
+        rsd_reply_done(r);
+        rsd_deferred_drop(t);
+}
+
 static void handle_request(rsd_client *c, cJSON *req) {
         rsd_server *s = c->server;
         const cJSON *id, *params;
         const char *method, *why;
         rsd_reply reply = {0};
         int code = rsd_msg_validate_request(req, &id, &method, &params, &why);
+        reply.client = c;
+        reply.id = id;
         if (code == RSD_RPC_INVALID_REQUEST) {
                 /* Without a valid envelope this cannot be a notification: always answer. */
                 client_send_error(c, id, code, why);
@@ -233,27 +304,11 @@ static void handle_request(rsd_client *c, cJSON *req) {
                 rsd_reply_error(&reply, code, "%s", why);
         else
                 s->cfg.dispatch(c, method, params, &reply, s->cfg.user);
-        if (!id) {   /* a notification: no reply, whatever happened */
+        if (!id || reply.deferred) {   /* a notification: no reply; deferred: later */
                 rsd_reply_done(&reply);
                 return;
         }
-        cJSON *msg;
-        if (reply.error_code) {
-                msg = rsd_msg_error(id, reply.error_code, reply.error_message, NULL);
-                rsd_reply_done(&reply);
-                client_send_json(c, msg, NULL, 0, false);
-        } else {
-                cJSON *result = reply.result ? reply.result : cJSON_CreateObject();
-                reply.result = NULL;
-                if (reply.n_atts && result)
-                        rsd_msg_add_attachments(result, reply.atts, reply.n_atts);
-                msg = rsd_msg_result(id, result);
-                /* ownership of the attachment buffers passes to the write */
-                client_send_json(c, msg, reply.atts, reply.n_atts, false);
-                reply.n_atts = 0;
-                rsd_reply_done(&reply);
-        }
-        cJSON_Delete(msg);
+        send_reply(c, id, &reply);
 }
 
 static int on_line(void *user, char *line, size_t len) {

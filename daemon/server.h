@@ -24,13 +24,31 @@ enum {
 };
 
 /* A reply under construction. Attachment data listed in atts is owned (free()d). */
+typedef struct rsd_deferred rsd_deferred;
+
 typedef struct rsd_reply {
         cJSON *result;
         int error_code;              /* 0 = success */
         char error_message[512];
         rsd_attachment *atts;
         size_t n_atts, cap_atts;
+        /* set by the server for rsd_reply_defer */
+        rsd_client *client;
+        const cJSON *id;
+        bool deferred;
 } rsd_reply;
+
+/* In a handler: the answer comes later (rsd_deferred_send), e.g. when data a client waits
+ * for is ready; the loop goes on meanwhile. NULL for a notification (no id) or without
+ * memory (answer now, then). The token holds the connection: it outlives a disconnect, and
+ * sending on it after one does nothing. */
+rsd_deferred *rsd_reply_defer(rsd_reply *r);
+/* Sends the answer in r (result with attachments, or error) and frees the token and r's
+ * contents. Loop thread. */
+void rsd_deferred_send(rsd_deferred *t, rsd_reply *r);
+/* Frees the token without an answer (shutdown). */
+void rsd_deferred_drop(rsd_deferred *t);
+bool rsd_deferred_client_gone(const rsd_deferred *t);
 
 /* Takes ownership of data (malloc'd). */
 int rsd_reply_attach(rsd_reply *r, const char *name, const char *dtype, const char *encoding,
@@ -48,6 +66,8 @@ typedef struct rsd_server_config {
         int max_clients;
         rsd_dispatch_cb dispatch;
         void *user;
+        /* called when a connection closes (it may own things, e.g. augmentation streams) */
+        void (*client_closed)(rsd_client *c, void *user);
 } rsd_server_config;
 
 int rsd_server_new(uv_loop_t *loop, const rsd_server_config *cfg, rsd_server **ret);

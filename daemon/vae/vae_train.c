@@ -536,14 +536,28 @@ int rsd_vae_train_run(rsd_job_ctx *c) {
         else
                 cJSON_AddNullToObject(fit, "resumed_from_epoch");
         cJSON_AddItemToObject(fit, "history", cJSON_Duplicate(ts.history, 1));
+        cJSON_AddNumberToObject(fit, "job_id", (double)rsd_job_id(c));
         k = rsd_model_vae_create(s, name, camera, fit, NULL, cfg_json ? cfg_json : "{}", w, wlen);
         free(w);
         free(cfg_json);
+        if (k == -EEXIST) {
+                /* stored by this very job before a crash took it (the checkpoint outlived the commit) */
+                rsd_model_version ev;
+                if (rsd_model_version_load(s, name, 1, &ev) == 0) {
+                        const cJSON *jid = cJSON_GetObjectItemCaseSensitive(ev.fit, "job_id");
+                        if (cJSON_IsNumber(jid) && (int64_t)jid->valuedouble == rsd_job_id(c))
+                                k = 0;
+                        rsd_model_version_done(&ev);
+                }
+        }
         if (k < 0) {
                 cJSON_Delete(fit);
-                k = rsd_job_fail(c, k, k == -EEXIST ? "a model named \"%s\" was made while this one trained; the "
-                                 "weights are kept in %s" : "cannot store model \"%s\": %s", name,
-                                 k == -EEXIST ? best : rsd_store_errmsg(s));
+                if (k == -EEXIST)
+                        k = rsd_job_fail(c, k, "a model named \"%s\" was made while this one trained; the weights "
+                                         "are kept in %s", name, best);
+                else
+                        k = rsd_job_fail(c, k, "cannot store model \"%s\" (%s); the weights are kept in %s", name,
+                                         rsd_store_errmsg(s), best);
                 goto out_keep;
         }
         /* scored on the held-out scenes like any generator: model.compare's numbers */

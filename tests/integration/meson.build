@@ -17,6 +17,7 @@ integration_tests = [
   ['test_consolidation', 240],
   ['test_noise_model', 400],
   ['test_vae_train', 400],
+  ['test_augment', 240],
 ]
 
 # tests/meson.build's test_env sets RSD_BUILD_DIR, RSD_SOURCE_DIR and the sanitizer options.

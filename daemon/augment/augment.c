@@ -1,0 +1,753 @@
+#include "daemon/augment/augment.h"
+
+#include <errno.h>
+#include <inttypes.h>
+#include <math.h>
+#include <stdarg.h>
+#include <stdio.h>
+#include <stdlib.h>
+#include <string.h>
+#include <sys/resource.h>
+#include <sys/syscall.h>
+#include <unistd.h>
+
+#include "common/log.h"
+#include "common/util.h"
+#include "daemon/image/image.h"
+#include "daemon/model/dataset.h"
+#include "daemon/model/model_rpc.h"
+#include "daemon/model/model_store.h"
+#include "daemon/noise/fit.h"
+#include "daemon/rpc.h"
+#include "daemon/vae/vae_gen.h"
+#include "proto/errors.h"
+
+#define MAX_STREAMS 8
+#define MAX_LOOKAHEAD 16
+#define MAX_BATCH_BYTES (64 << 20)
+#define NAIVE_EFFECTS "random_dropout,gaussian_noise"
+
+typedef enum gen_kind { GEN_PHYSICAL, GEN_VAE, GEN_NAIVE } gen_kind;
+
+typedef struct aug_batch {
+        int64_t index;
+        float *depth, *clean;
+        uint8_t *color, *valid;
+        cJSON *samples;
+} aug_batch;
+
+typedef struct aug_stream {
+        rsd_augment *a;
+        int64_t id;
+        rsd_client *client;
+        /* settings, fixed at open */
+        gen_kind kind;
+        char model[RSD_MODEL_NAME_MAX + 1];
+        int version;
+        int64_t *ids;
+        int n_ids;
+        rsd_noise_gt gt;
+        int batch, width, height, lookahead, rank, world;
+        uint64_t seed;
+        char *db_path;
+        /* the producer */
+        uv_thread_t thread;
+        bool started;
+        uv_mutex_t lock;
+        uv_cond_t cond;
+        bool stop, exited;              /* under lock */
+        aug_batch *ring[MAX_LOOKAHEAD]; /* under lock */
+        int head, count;
+        int err;                        /* under lock: the producer failed */
+        char errmsg[256];
+        /* loop side */
+        rsd_deferred *waiting;
+        int64_t delivered;
+        struct aug_stream *next;
+} aug_stream;
+
+struct rsd_augment {
+        rsd_daemon *d;
+        uv_async_t async;
+        aug_stream *streams;            /* open */
+        aug_stream *zombies;            /* closed, producer still finishing */
+        int64_t next_id;
+};
+
+static void batch_free(aug_batch *b) {
+        if (!b)
+                return;
+        free(b->depth);
+        free(b->clean);
+        free(b->color);
+        free(b->valid);
+        cJSON_Delete(b->samples);
+        free(b);
+}
+
+/* ---- the producer thread ---- */
+
+typedef struct scene_cache {
+        bool loaded;
+        rsd_noise_scene sc;
+        rsd_pixel_features *pf;
+} scene_cache;
+
+static int fail(aug_stream *s, int k, const char *fmt, ...) __attribute__((format(printf, 3, 4)));
+static int fail(aug_stream *s, int k, const char *fmt, ...) {
+        va_list ap;
+        uv_mutex_lock(&s->lock);
+        va_start(ap, fmt);
+        vsnprintf(s->errmsg, sizeof(s->errmsg), fmt, ap);
+        va_end(ap);
+        s->err = k < 0 ? k : -EIO;
+        uv_mutex_unlock(&s->lock);
+        return k;
+}
+
+static bool stopping(aug_stream *s) {
+        uv_mutex_lock(&s->lock);
+        bool r = s->stop;
+        uv_mutex_unlock(&s->lock);
+        return r;
+}
+
+static int scene_get(aug_stream *s, rsd_store *st, scene_cache *cache, int i, rsd_noise_camera_kind cam,
+                     bool features) {
+        scene_cache *c = &cache[i];
+        if (c->loaded)
+                return 0;
+        char err[256];
+        int k = rsd_noise_scene_load(st, s->ids[i], s->gt, &c->sc, err, sizeof(err));
+        if (k < 0)
+                return fail(s, k, "%s", err);
+        if (s->kind == GEN_PHYSICAL)
+                c->sc.cam.kind = cam;   /* the model's camera, as model.compare does */
+        if (features) {
+                size_t n = (size_t)c->sc.width * (size_t)c->sc.height;
+                if (!(c->pf = malloc(n * sizeof(*c->pf)))) {
+                        rsd_noise_scene_free(&c->sc);
+                        return fail(s, -ENOMEM, "out of memory");
+                }
+                for (size_t p = 0; p < n; p++) {
+                        rsd_fit_features_from_planes(&c->sc.feat, p, &c->pf[p]);
+                        if (!(c->sc.gt_m[p] > 0))
+                                c->pf[p].z = 1; /* not read: a pixel without GT samples to 0 */
+                }
+        }
+        c->loaded = true;
+        return 0;
+}
+
+static int produce(aug_stream *s, rsd_store *st) {
+        rsd_model_version v = {0};
+        rsd_noise_model *m = NULL;
+        rsd_vae_gen *g = NULL;
+        scene_cache *cache = calloc((size_t)s->n_ids, sizeof(*cache));
+        float *tmp = NULL;
+        uint16_t *z16 = NULL;
+        size_t tmp_cap = 0;
+        int k = 0;
+        char err[256] = "";
+
+        if (!cache)
+                return fail(s, -ENOMEM, "out of memory");
+        if (s->kind == GEN_NAIVE) {
+                k = rsd_noise_model_new_from_list(RSD_NOISE_D435, NAIVE_EFFECTS, &m);
+        } else if ((k = rsd_model_version_load(st, s->model, s->version, &v)) == 0) {
+                if (s->kind == GEN_PHYSICAL) {
+                        k = rsd_model_build(&v, &m);
+                } else {
+                        uint8_t *w = NULL;
+                        size_t len = 0;
+                        k = rsd_model_vae_weights(st, v.model_id, v.version, &w, &len);
+                        if (k == 0)
+                                k = rsd_vae_gen_new(w, len, 1, &g, err, sizeof(err));
+                        free(w);
+                }
+        }
+        if (k < 0) {
+                fail(s, k, "generator %s: cannot load it: %s", s->kind == GEN_NAIVE ? "naive" : s->model,
+                     err[0] ? err : strerror(-k));
+                goto out;
+        }
+        rsd_noise_camera_kind cam = m ? rsd_noise_model_camera(m) : RSD_NOISE_D435;
+        size_t out_n = (size_t)s->width * (size_t)s->height;
+        for (int64_t b = 0; !stopping(s); b++) {
+                uv_mutex_lock(&s->lock);
+                while (!s->stop && s->count >= s->lookahead)
+                        uv_cond_wait(&s->cond, &s->lock);
+                bool stop = s->stop;
+                uv_mutex_unlock(&s->lock);
+                if (stop)
+                        break;
+                aug_batch *bt = calloc(1, sizeof(*bt));
+                if (!bt || !(bt->depth = malloc(s->batch * out_n * sizeof(float))) ||
+                    !(bt->clean = malloc(s->batch * out_n * sizeof(float))) || !(bt->color = malloc(s->batch * out_n * 3)) ||
+                    !(bt->valid = malloc(s->batch * out_n)) || !(bt->samples = cJSON_CreateArray())) {
+                        batch_free(bt);
+                        k = fail(s, -ENOMEM, "out of memory");
+                        goto out;
+                }
+                bt->index = b;
+                for (int j = 0; j < s->batch; j++) {
+                        if (stopping(s)) {
+                                batch_free(bt);
+                                goto out;
+                        }
+                        uint64_t gi = (uint64_t)((b * s->batch + j) * s->world + s->rank);
+                        uint64_t h = rsd_hash64(s->seed ^ rsd_hash64(gi + 1));
+                        int si = (int)(h % (uint64_t)s->n_ids);
+                        if ((k = scene_get(s, st, cache, si, cam, s->kind != GEN_VAE)) < 0) {
+                                batch_free(bt);
+                                goto out;
+                        }
+                        rsd_noise_scene *sc = &cache[si].sc;
+                        size_t n = (size_t)sc->width * (size_t)sc->height;
+                        if (n > tmp_cap) {
+                                free(tmp);
+                                free(z16);
+                                tmp = malloc(n * sizeof(float));
+                                z16 = malloc(n * sizeof(uint16_t));
+                                tmp_cap = n;
+                                if (!tmp || !z16) {
+                                        batch_free(bt);
+                                        k = fail(s, -ENOMEM, "out of memory");
+                                        goto out;
+                                }
+                        }
+                        uint64_t seed = rsd_hash64(h + 0x51ed);
+                        if (g) {
+                                k = rsd_vae_gen_frames(g, sc->gt_m, sc->color, sc->width, sc->height, 1, seed, tmp);
+                        } else {
+                                k = rsd_noise_model_sample(m, &sc->cam, sc->gt_m, cache[si].pf, seed, z16);
+                                for (size_t p = 0; k == 0 && p < n; p++)
+                                        tmp[p] = (float)(z16[p] * sc->cam.depth_scale);
+                        }
+                        float *od = bt->depth + (size_t)j * out_n, *oc = bt->clean + (size_t)j * out_n;
+                        uint8_t *ocol = bt->color + (size_t)j * out_n * 3;
+                        bool same = sc->width == s->width && sc->height == s->height;
+                        if (k == 0 && same) {
+                                memcpy(od, tmp, n * sizeof(float));
+                                for (size_t p = 0; p < n; p++)
+                                        oc[p] = sc->gt_m[p] > 0 ? sc->gt_m[p] : 0.0f;
+                        } else if (k == 0) {
+                                /* nearest for depth: an interpolated depth would be a new, wrong one */
+                                k = rsd_image_resize_f32(tmp, sc->width, sc->height, od, s->width, s->height, 1);
+                                if (k == 0)
+                                        k = rsd_image_resize_f32(sc->gt_m, sc->width, sc->height, oc, s->width,
+                                                                 s->height, 1);
+                        }
+                        if (k == 0 && sc->color)
+                                k = same ? (memcpy(ocol, sc->color, n * 3), 0)
+                                         : rsd_image_resize_u8(sc->color, sc->width, sc->height, 3, ocol, s->width,
+                                                               s->height, 0);
+                        else if (k == 0)
+                                memset(ocol, 0, out_n * 3);
+                        if (k < 0) {
+                                batch_free(bt);
+                                fail(s, k, "scene %" PRId64 ": generating a frame failed: %s", s->ids[si],
+                                     strerror(-k));
+                                goto out;
+                        }
+                        uint8_t *ov = bt->valid + (size_t)j * out_n;
+                        for (size_t p = 0; p < out_n; p++) {
+                                if (!(od[p] > 0) || !isfinite(od[p]))
+                                        od[p] = 0;
+                                if (!(oc[p] > 0))
+                                        oc[p] = 0;
+                                ov[p] = od[p] > 0;
+                        }
+                        cJSON *e = cJSON_CreateObject();
+                        cJSON_AddNumberToObject(e, "index", (double)gi);
+                        cJSON_AddNumberToObject(e, "scene", (double)s->ids[si]);
+                        cJSON_AddItemToArray(bt->samples, e);
+                }
+                uv_mutex_lock(&s->lock);
+                s->ring[(s->head + s->count) % s->lookahead] = bt;
+                s->count++;
+                uv_mutex_unlock(&s->lock);
+                uv_async_send(&s->a->async);
+        }
+        k = 0;
+out:
+        for (int i = 0; i < s->n_ids; i++)
+                if (cache[i].loaded) {
+                        rsd_noise_scene_free(&cache[i].sc);
+                        free(cache[i].pf);
+                }
+        free(cache);
+        free(tmp);
+        free(z16);
+        rsd_noise_model_free(m);
+        rsd_vae_gen_free(g);
+        rsd_model_version_done(&v);
+        return k;
+}
+
+static void producer(void *arg) {
+        aug_stream *s = arg;
+        /* background work: the loop and the recorder go first */
+        setpriority(PRIO_PROCESS, (id_t)syscall(SYS_gettid), 10);
+        rsd_store *st = NULL;
+        char *err = NULL;
+        int k = rsd_store_open(s->db_path, rsd_migrations, rsd_migrations_count, &st, &err);
+        if (k < 0)
+                fail(s, k, "cannot open the database: %s", err ? err : strerror(-k));
+        else
+                produce(s, st);
+        free(err);
+        rsd_store_close(st);
+        uv_mutex_lock(&s->lock);
+        s->exited = true;
+        uv_mutex_unlock(&s->lock);
+        uv_async_send(&s->a->async);
+}
+
+/* ---- the loop side ---- */
+
+static void stream_free(aug_stream *s) {
+        for (int i = 0; i < s->count; i++)
+                batch_free(s->ring[(s->head + i) % s->lookahead]);
+        uv_mutex_destroy(&s->lock);
+        uv_cond_destroy(&s->cond);
+        free(s->ids);
+        free(s->db_path);
+        free(s);
+}
+
+/* Answers r with the oldest batch of s (taken off the ring). */
+static void batch_reply(aug_stream *s, aug_batch *b, rsd_reply *r) {
+        int64_t B = s->batch, H = s->height, W = s->width;
+        int64_t shape3[3] = {B, H, W}, shape4[4] = {B, H, W, 3};
+        size_t n = (size_t)(B * H * W);
+        r->result = cJSON_CreateObject();
+        cJSON_AddNumberToObject(r->result, "stream", (double)s->id);
+        cJSON_AddNumberToObject(r->result, "index", (double)b->index);
+        cJSON_AddItemToObject(r->result, "samples", b->samples);
+        b->samples = NULL;
+        int k = rsd_reply_attach(r, "depth", "<f4", NULL, 3, shape3, b->depth, n * sizeof(float));
+        b->depth = NULL;
+        k |= rsd_reply_attach(r, "clean", "<f4", NULL, 3, shape3, b->clean, n * sizeof(float));
+        b->clean = NULL;
+        k |= rsd_reply_attach(r, "color", "|u1", NULL, 4, shape4, b->color, n * 3);
+        b->color = NULL;
+        k |= rsd_reply_attach(r, "valid", "|u1", NULL, 3, shape3, b->valid, n);
+        b->valid = NULL;
+        batch_free(b);
+        if (k < 0) {
+                cJSON_Delete(r->result);
+                r->result = NULL;
+                rsd_reply_error(r, RSD_RPC_INTERNAL_ERROR, "out of memory");
+        }
+        s->delivered++;
+}
+
+static aug_batch *take(aug_stream *s) {
+        uv_mutex_lock(&s->lock);
+        aug_batch *b = NULL;
+        if (s->count > 0) {
+                b = s->ring[s->head];
+                s->head = (s->head + 1) % s->lookahead;
+                s->count--;
+                uv_cond_signal(&s->cond);       /* room for the producer */
+        }
+        uv_mutex_unlock(&s->lock);
+        return b;
+}
+
+/* Unlinks s and lets its producer finish in the background (the loop never waits for it). */
+static void stream_close(rsd_augment *a, aug_stream *s, const char *why) {
+        for (aug_stream **p = &a->streams; *p; p = &(*p)->next)
+                if (*p == s) {
+                        *p = s->next;
+                        break;
+                }
+        if (s->waiting) {
+                rsd_reply r = {0};
+                rsd_reply_error(&r, RSD_RPC_NOT_FOUND, "stream %" PRId64 " was closed: %s", s->id, why);
+                rsd_deferred_send(s->waiting, &r);
+                s->waiting = NULL;
+        }
+        uv_mutex_lock(&s->lock);
+        s->stop = true;
+        uv_cond_broadcast(&s->cond);
+        uv_mutex_unlock(&s->lock);
+        s->next = a->zombies;
+        a->zombies = s;
+        uv_async_send(&a->async);
+}
+
+static void reap(rsd_augment *a, bool wait) {
+        for (aug_stream **p = &a->zombies; *p;) {
+                aug_stream *s = *p;
+                uv_mutex_lock(&s->lock);
+                bool done = s->exited || !s->started;
+                uv_mutex_unlock(&s->lock);
+                if (!done && !wait) {
+                        p = &s->next;
+                        continue;
+                }
+                if (s->started)
+                        uv_thread_join(&s->thread);
+                *p = s->next;
+                stream_free(s);
+        }
+}
+
+static void on_async(uv_async_t *h) {
+        rsd_augment *a = h->data;
+        for (aug_stream *s = a->streams, *next; s; s = next) {
+                next = s->next;
+                if (!s->waiting)
+                        continue;
+                aug_batch *b = take(s);
+                if (b) {
+                        rsd_reply r = {0};
+                        batch_reply(s, b, &r);
+                        rsd_deferred_send(s->waiting, &r);
+                        s->waiting = NULL;
+                        continue;
+                }
+                uv_mutex_lock(&s->lock);
+                int err = s->err;
+                char msg[256];
+                snprintf(msg, sizeof(msg), "%s", s->errmsg);
+                uv_mutex_unlock(&s->lock);
+                if (err) {
+                        rsd_reply r = {0};
+                        rsd_reply_error(&r, RSD_RPC_INTERNAL_ERROR, "stream %" PRId64 ": %s", s->id, msg);
+                        rsd_deferred_send(s->waiting, &r);
+                        s->waiting = NULL;
+                        log_warning("augment stream %" PRId64 ": %s; closed", s->id, msg);
+                        stream_close(a, s, msg);
+                }
+        }
+        reap(a, false);
+}
+
+int rsd_augment_new(rsd_daemon *d, rsd_augment **ret) {
+        rsd_augment *a = calloc(1, sizeof(*a));
+        if (!a)
+                return -ENOMEM;
+        a->d = d;
+        a->next_id = 1;
+        int k = uv_async_init(d->loop, &a->async, on_async);
+        if (k < 0) {
+                free(a);
+                return k;
+        }
+        a->async.data = a;
+        *ret = a;
+        return 0;
+}
+
+static void on_closed(uv_handle_t *h) {
+        free(h->data);
+}
+
+void rsd_augment_free(rsd_augment *a) {
+        if (!a)
+                return;
+        while (a->streams) {
+                aug_stream *s = a->streams;
+                if (s->waiting) {
+                        rsd_deferred_drop(s->waiting);
+                        s->waiting = NULL;
+                }
+                stream_close(a, s, "rsdd is stopping");
+        }
+        reap(a, true);
+        uv_close((uv_handle_t *)&a->async, on_closed);
+}
+
+void rsd_augment_client_closed(rsd_augment *a, rsd_client *c) {
+        for (aug_stream *s = a ? a->streams : NULL, *next; s; s = next) {
+                next = s->next;
+                if (s->client != c)
+                        continue;
+                if (s->waiting) {
+                        rsd_deferred_drop(s->waiting);  /* nobody to answer */
+                        s->waiting = NULL;
+                }
+                stream_close(a, s, "its connection closed");
+        }
+}
+
+int rsd_augment_streams(rsd_augment *a) {
+        int n = 0;
+        for (aug_stream *s = a ? a->streams : NULL; s; s = s->next)
+                n++;
+        return n;
+}
+
+/* ---- methods ---- */
+
+static aug_stream *find(rsd_augment *a, rsd_client *c, int64_t id) {
+        for (aug_stream *s = a->streams; s; s = s->next)
+                if (s->id == id && s->client == c)
+                        return s;
+        return NULL;
+}
+
+/* Size of a processed scene; -ENOENT no scene, -ENODATA not processed. */
+static int scene_size(rsd_store *st, int64_t id, int *w, int *h) {
+        sqlite3_stmt *q;
+        int rc = sqlite3_prepare_v2(rsd_store_db(st), "SELECT s.width, s.height, (SELECT count(*) FROM scene_gt g "
+                                    "WHERE g.scene_id = s.id) FROM scenes s WHERE s.id = ?1", -1, &q, NULL);
+        if (rc != SQLITE_OK)
+                return rsd_store_fail(st, rc);
+        sqlite3_bind_int64(q, 1, id);
+        rc = sqlite3_step(q);
+        int k = rc == SQLITE_ROW ? 0 : rc == SQLITE_DONE ? -ENOENT : rsd_store_fail(st, rc);
+        if (k == 0) {
+                *w = sqlite3_column_int(q, 0);
+                *h = sqlite3_column_int(q, 1);
+                if (sqlite3_column_int(q, 2) == 0)
+                        k = -ENODATA;
+        }
+        sqlite3_finalize(q);
+        return k;
+}
+
+int rsd_rpc_augment_open(rsd_daemon *d, rsd_client *c, const cJSON *params, rsd_reply *r) {
+        rsd_augment *a = d->augment;
+        const char *gen, *label, *gt;
+        int64_t batch, width, height, seed, rank, world, lookahead;
+        if (!a)
+                return rsd_rpc_no_jobs(d, r);
+        if (rsd_rpc_param_str(r, params, "generator", 80, &gen) < 0 ||
+            rsd_rpc_param_str(r, params, "label", 200, &label) < 0 || rsd_rpc_param_str(r, params, "gt", 8, &gt) < 0 ||
+            rsd_rpc_param_int(r, params, "batch", false, 8, 1, 64, &batch) < 0 ||
+            rsd_rpc_param_int(r, params, "width", false, 0, 16, 4096, &width) < 0 ||
+            rsd_rpc_param_int(r, params, "height", false, 0, 16, 4096, &height) < 0 ||
+            rsd_rpc_param_int(r, params, "seed", false, 1, 0, INT64_MAX, &seed) < 0 ||
+            rsd_rpc_param_int(r, params, "world", false, 1, 1, 1024, &world) < 0 ||
+            rsd_rpc_param_int(r, params, "rank", false, 0, 0, 1023, &rank) < 0 ||
+            rsd_rpc_param_int(r, params, "lookahead", false, 4, 1, MAX_LOOKAHEAD, &lookahead) < 0)
+                return r->error_code;
+        if (!gen)
+                return rsd_reply_error(r, RSD_RPC_INVALID_PARAMS, "missing parameter \"generator\" (a model name, "
+                                       "NAME@VERSION, or \"naive\")");
+        if (rank >= world)
+                return rsd_reply_error(r, RSD_RPC_INVALID_PARAMS, "parameter \"rank\" must be below \"world\"");
+        if ((width == 0) != (height == 0))
+                return rsd_reply_error(r, RSD_RPC_INVALID_PARAMS, "give \"width\" and \"height\" together");
+        if (gt && strcmp(gt, "proxy") && strcmp(gt, "truth"))
+                return rsd_reply_error(r, RSD_RPC_INVALID_PARAMS, "parameter \"gt\" must be proxy or truth");
+        if (rsd_augment_streams(a) >= MAX_STREAMS)
+                return rsd_reply_error(r, RSD_RPC_INVALID_STATE, "%d augmentation streams are open already (the "
+                                       "limit): close one", MAX_STREAMS);
+        aug_stream *s = calloc(1, sizeof(*s));
+        if (!s)
+                return rsd_reply_error(r, RSD_RPC_INTERNAL_ERROR, "out of memory");
+        s->a = a;
+        s->client = c;
+        s->batch = (int)batch;
+        s->seed = (uint64_t)seed;
+        s->rank = (int)rank;
+        s->world = (int)world;
+        s->lookahead = (int)lookahead;
+        s->gt = gt && strcmp(gt, "truth") == 0 ? RSD_NOISE_GT_TRUTH : RSD_NOISE_GT_PROXY;
+        uv_mutex_init(&s->lock);
+        uv_cond_init(&s->cond);
+        cJSON *gj = cJSON_CreateObject();
+        int k = 0;
+        if (strcmp(gen, "naive") == 0) {
+                s->kind = GEN_NAIVE;
+                cJSON_AddStringToObject(gj, "name", "naive");
+                cJSON_AddNullToObject(gj, "version");
+                cJSON_AddStringToObject(gj, "kind", "naive");
+                cJSON_AddStringToObject(gj, "effects", NAIVE_EFFECTS);
+        } else {
+                char name[RSD_MODEL_NAME_MAX + 16];
+                snprintf(name, sizeof(name), "%s", gen);
+                char *at = strchr(name, '@');
+                int version = 0;
+                if (at) {
+                        *at = 0;
+                        char *end;
+                        long vl = strtol(at + 1, &end, 10);
+                        if (*end || vl < 1 || vl > 1000000) {
+                                k = rsd_reply_error(r, RSD_RPC_INVALID_PARAMS, "generator \"%s\": the version after "
+                                                    "'@' must be a positive integer", gen);
+                                goto fail;
+                        }
+                        version = (int)vl;
+                }
+                rsd_model_version v;
+                if (!rsd_model_name_valid(name) || (k = rsd_model_version_load(d->store, name, version, &v)) == -ENOENT) {
+                        k = rsd_reply_error(r, RSD_RPC_NOT_FOUND, "no generator \"%s\" (a model of rsdctl model list, "
+                                            "or \"naive\")", gen);
+                        goto fail;
+                }
+                if (k < 0) {
+                        k = rsd_rpc_storage_error(d, r, k, "cannot read the model");
+                        goto fail;
+                }
+                s->kind = strcmp(v.kind, "vae") == 0 ? GEN_VAE : GEN_PHYSICAL;
+                snprintf(s->model, sizeof(s->model), "%s", v.name);
+                s->version = v.version;
+                cJSON_AddStringToObject(gj, "name", v.name);
+                cJSON_AddNumberToObject(gj, "version", v.version);
+                cJSON_AddStringToObject(gj, "kind", s->kind == GEN_VAE ? "vae" : "physical");
+                rsd_model_version_done(&v);
+        }
+        /* the scenes */
+        cJSON *ids = cJSON_CreateObject();
+        if (rsd_rpc_copy_scene_ids(r, params, "scenes", ids) < 0) {
+                cJSON_Delete(ids);
+                k = r->error_code;
+                goto fail;
+        }
+        const cJSON *arr = cJSON_GetObjectItemCaseSensitive(ids, "scenes"), *e;
+        if (arr && label) {
+                cJSON_Delete(ids);
+                k = rsd_reply_error(r, RSD_RPC_INVALID_PARAMS, "give \"scenes\" or \"label\", not both");
+                goto fail;
+        }
+        if (arr) {
+                s->ids = calloc((size_t)cJSON_GetArraySize(arr), sizeof(*s->ids));
+                cJSON_ArrayForEach(e, arr)
+                        if (s->ids)
+                                s->ids[s->n_ids++] = (int64_t)e->valuedouble;
+        } else if ((k = rsd_noise_scene_ids(d->store, label, &s->ids, &s->n_ids)) < 0) {
+                cJSON_Delete(ids);
+                k = rsd_rpc_storage_error(d, r, k, "cannot list the scenes");
+                goto fail;
+        }
+        cJSON_Delete(ids);
+        if (!s->ids || s->n_ids == 0) {
+                k = rsd_reply_error(r, label ? RSD_RPC_NOT_FOUND : RSD_RPC_INVALID_STATE,
+                                    label ? "no processed scene has the label \"%s\"" : "no processed scene%s (rsdctl "
+                                    "scene process)", label ? label : "");
+                goto fail;
+        }
+        for (int i = 0; i < s->n_ids; i++) {
+                int w = 0, h = 0;
+                k = scene_size(d->store, s->ids[i], &w, &h);
+                if (k == -ENOENT || k == -ENODATA) {
+                        k = rsd_reply_error(r, k == -ENOENT ? RSD_RPC_NOT_FOUND : RSD_RPC_INVALID_STATE,
+                                            k == -ENOENT ? "no scene %" PRId64 : "scene %" PRId64 " is not processed "
+                                            "(rsdctl scene process)", s->ids[i]);
+                        goto fail;
+                }
+                if (k < 0) {
+                        k = rsd_rpc_storage_error(d, r, k, "cannot read the scenes");
+                        goto fail;
+                }
+                if (width == 0 && i > 0 && (w != s->width || h != s->height)) {
+                        k = rsd_reply_error(r, RSD_RPC_INVALID_PARAMS, "the scenes differ in size (%dx%d and %dx%d): "
+                                            "give \"width\" and \"height\"", s->width, s->height, w, h);
+                        goto fail;
+                }
+                if (width == 0) {
+                        s->width = w;
+                        s->height = h;
+                }
+        }
+        if (width) {
+                s->width = (int)width;
+                s->height = (int)height;
+        }
+        /* one answer is one write: keep it within what a client's queue holds */
+        double bytes = 13.0 * s->batch * s->width * s->height;
+        if (bytes > (double)MAX_BATCH_BYTES) {
+                k = rsd_reply_error(r, RSD_RPC_INVALID_PARAMS, "a batch of %d at %dx%d is %.0f MiB, above the %d MiB "
+                                    "a batch may have: ask for a smaller batch or size", s->batch, s->width, s->height,
+                                    bytes / 1048576.0, MAX_BATCH_BYTES >> 20);
+                goto fail;
+        }
+        if (!(s->db_path = strdup(rsd_store_path(d->store)))) {
+                k = rsd_reply_error(r, RSD_RPC_INTERNAL_ERROR, "out of memory");
+                goto fail;
+        }
+        s->id = a->next_id++;
+        if ((k = uv_thread_create(&s->thread, producer, s)) < 0) {
+                k = rsd_reply_error(r, RSD_RPC_INTERNAL_ERROR, "cannot start the stream's thread: %s", uv_strerror(k));
+                goto fail;
+        }
+        s->started = true;
+        s->next = a->streams;
+        a->streams = s;
+        log_info("augment stream %" PRId64 ": %s, %d scenes, batches of %d at %dx%d", s->id,
+                 s->kind == GEN_NAIVE ? "naive" : s->model, s->n_ids, s->batch, s->width, s->height);
+
+        r->result = cJSON_CreateObject();
+        cJSON_AddNumberToObject(r->result, "stream", (double)s->id);
+        cJSON_AddItemToObject(r->result, "generator", gj);
+        cJSON *sa = cJSON_AddArrayToObject(r->result, "scenes");
+        for (int i = 0; i < s->n_ids; i++)
+                cJSON_AddItemToArray(sa, cJSON_CreateNumber((double)s->ids[i]));
+        cJSON_AddNumberToObject(r->result, "batch", s->batch);
+        cJSON_AddNumberToObject(r->result, "width", s->width);
+        cJSON_AddNumberToObject(r->result, "height", s->height);
+        cJSON *arrays = cJSON_AddArrayToObject(r->result, "arrays");
+        const char *names[4] = {"depth", "clean", "color", "valid"}, *dtypes[4] = {"<f4", "<f4", "|u1", "|u1"};
+        for (int i = 0; i < 4; i++) {
+                cJSON *o = cJSON_CreateObject();
+                cJSON_AddStringToObject(o, "name", names[i]);
+                cJSON_AddStringToObject(o, "dtype", dtypes[i]);
+                cJSON *sh = cJSON_AddArrayToObject(o, "shape");
+                cJSON_AddItemToArray(sh, cJSON_CreateNumber(s->batch));
+                cJSON_AddItemToArray(sh, cJSON_CreateNumber(s->height));
+                cJSON_AddItemToArray(sh, cJSON_CreateNumber(s->width));
+                if (i == 2)
+                        cJSON_AddItemToArray(sh, cJSON_CreateNumber(3));
+                cJSON_AddItemToArray(arrays, o);
+        }
+        return 0;
+fail:
+        cJSON_Delete(gj);
+        free(s->ids);
+        free(s->db_path);
+        uv_mutex_destroy(&s->lock);
+        uv_cond_destroy(&s->cond);
+        free(s);
+        return k;
+}
+
+int rsd_rpc_augment_next(rsd_daemon *d, rsd_client *c, const cJSON *params, rsd_reply *r) {
+        int64_t id;
+        if (rsd_rpc_param_int(r, params, "stream", true, 0, 1, INT64_MAX, &id) < 0)
+                return r->error_code;
+        aug_stream *s = d->augment ? find(d->augment, c, id) : NULL;
+        if (!s)
+                return rsd_reply_error(r, RSD_RPC_NOT_FOUND, "no augmentation stream %" PRId64 " on this connection",
+                                       id);
+        if (s->waiting)
+                return rsd_reply_error(r, RSD_RPC_INVALID_STATE, "an augment.next of stream %" PRId64 " is pending",
+                                       id);
+        aug_batch *b = take(s);
+        if (b) {
+                batch_reply(s, b, r);
+                return 0;
+        }
+        uv_mutex_lock(&s->lock);
+        int err = s->err;
+        char msg[256];
+        snprintf(msg, sizeof(msg), "%s", s->errmsg);
+        uv_mutex_unlock(&s->lock);
+        if (err) {
+                stream_close(d->augment, s, msg);
+                return rsd_reply_error(r, RSD_RPC_INTERNAL_ERROR, "stream %" PRId64 ": %s", id, msg);
+        }
+        if (!(s->waiting = rsd_reply_defer(r)))
+                return rsd_reply_error(r, RSD_RPC_INTERNAL_ERROR, "cannot wait for the batch");
+        return 0;
+}
+
+int rsd_rpc_augment_close(rsd_daemon *d, rsd_client *c, const cJSON *params, rsd_reply *r) {
+        int64_t id;
+        if (rsd_rpc_param_int(r, params, "stream", true, 0, 1, INT64_MAX, &id) < 0)
+                return r->error_code;
+        aug_stream *s = d->augment ? find(d->augment, c, id) : NULL;
+        if (!s)
+                return rsd_reply_error(r, RSD_RPC_NOT_FOUND, "no augmentation stream %" PRId64 " on this connection",
+                                       id);
+        r->result = cJSON_CreateObject();
+        cJSON_AddNumberToObject(r->result, "stream", (double)id);
+        cJSON_AddNumberToObject(r->result, "batches", (double)s->delivered);
+        stream_close(d->augment, s, "closed by augment.close");
+        return 0;
+}

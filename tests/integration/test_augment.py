@@ -1,0 +1,359 @@
+#!/usr/bin/python3
+"""Online augmentation (augment.open, augment.next, augment.close) through the Python client
+rsd: batches from the naive baselines and from a fitted physical model (shapes and dtypes,
+masks, the clean depth equal to the scene's proxy GT, noise present and bounded, one stream
+per seed), the errors, consumers that vanish mid-stream, ranks that never share a sample, the
+PyTorch dataset over DataLoader workers, and the example training script end to end. The
+torch parts skip without PyTorch."""
+import sys
+
+sys.dont_write_bytecode = True
+import os
+import pickle
+import socket
+import subprocess
+import unittest
+
+import noiseloop
+import rsdtest
+from rsdtest import INVALID_PARAMS, INVALID_STATE, NOT_FOUND, H, W
+
+sys.path.insert(0, os.path.join(rsdtest.SOURCE_DIR, "scripts"))
+import rsd  # noqa: E402
+
+np = rsdtest.np
+try:
+    import torch
+    import torch.utils.data
+    import rsd.torch
+    HAVE_TORCH = True
+except Exception:   # not installed (or broken): the torch tests skip
+    HAVE_TORCH = False
+NO_TORCH = "PyTorch is not installed (python3-torch)"
+EXAMPLE = os.path.join(rsdtest.SOURCE_DIR, "scripts", "examples", "train_denoiser.py")
+FRAMES = 12
+ARRAYS = [("depth", "<f4", 3), ("clean", "<f4", 3), ("color", "|u1", 4), ("valid", "|u1", 3)]
+
+
+class Augment(rsdtest.RsdTestCase):
+    def daemon(self):
+        """A daemon with two processed scenes (self.ids)."""
+        d = self.start_daemon(fps=30, extra_args=["--sim-scene-per-recording"])
+        self.ids = noiseloop.record_scenes(self, d, 2, FRAMES)
+        return d
+
+    def rsd_client(self, d):
+        c = rsd.Client(d.sock, timeout=rsdtest.T_RPC)
+        self.addCleanup(c.close)
+        return c
+
+    def first(self, c, generator, **kw):
+        """The first batch of a new stream (closed again)."""
+        it = rsd.augment_batches(c, generator, max_batches=1, **kw)
+        try:
+            return next(it)
+        finally:
+            it.close()
+
+    def batches(self, c, generator, n, **kw):
+        return list(rsd.augment_batches(c, generator, max_batches=n, **kw))
+
+    def read_responses(self, c, n):
+        out = []
+        while len(out) < n:
+            msg = c.read_message()
+            if not c.is_notification(msg):
+                out.append(msg)
+        return out
+
+    def check_batch(self, b, batch, height, width, gts=None, gt_key="proxy_gt", ctx=""):
+        """The documented shapes and dtypes, the masks, noise present and bounded; with gts
+        (scene.gt arrays by scene id), clean and color equal to the sample's scene's."""
+        depth, clean, color, valid = b["depth"], b["clean"], b["color"], b["valid"]
+        for name, a, dt, shape in [("depth", depth, np.float32, (batch, height, width)),
+                                   ("clean", clean, np.float32, (batch, height, width)),
+                                   ("color", color, np.uint8, (batch, height, width, 3)),
+                                   ("valid", valid, np.uint8, (batch, height, width))]:
+            self.assertEqual((a.dtype, a.shape), (np.dtype(dt), shape), "%s %s" % (name, ctx))
+        self.assertEqual(len(b["samples"]), batch, ctx)
+        self.assertTrue(np.isfinite(depth).all() and np.isfinite(clean).all(), ctx)
+        self.assertGreaterEqual(depth.min(), 0, ctx)
+        self.assertTrue(np.isin(valid, [0, 1]).all(), ctx)
+        np.testing.assert_array_equal(valid != 0, depth > 0, "valid == (depth > 0) " + ctx)
+        self.assertFalse(depth[clean == 0].any(), "depth where clean is a hole " + ctx)
+        self.assertTrue(((clean > 0) & (depth == 0)).any(), "no dropout in a whole batch " + ctx)
+        for j, s in enumerate(b["samples"]):
+            self.assertIn(s["scene"], self.ids, ctx)
+            m = (valid[j] != 0) & (clean[j] > 0)
+            self.assertTrue(m.any(), "sample %d has no valid pixel %s" % (j, ctx))
+            err = np.abs(depth[j] - clean[j])[m]
+            self.assertTrue((err > 0).any(), "sample %d has no noise %s" % (j, ctx))
+            self.assertLess(float(np.median(err)), 0.5, "sample %d: median |depth - clean| %s" % (j, ctx))
+            if gts is None:
+                continue
+            gt = gts[s["scene"]]
+            if (height, width) == gt[gt_key].shape:
+                np.testing.assert_array_equal(clean[j], gt[gt_key], "sample %d clean %s" % (j, ctx))
+                np.testing.assert_array_equal(color[j], gt["color_median"], "sample %d color %s" % (j, ctx))
+            else:   # resized nearest: every clean value is one of the scene's
+                self.assertTrue(np.isin(clean[j], gt[gt_key]).all(), "sample %d clean %s" % (j, ctx))
+
+    # -- (a) streams from the naive baselines and a fitted model; (d) ranks
+    def test_streams(self):
+        d = self.daemon()
+        c = self.client(d)
+        c.call("events.subscribe", {"topics": ["job"]})
+        c.call("model.create", {"name": "m"})
+        fit = noiseloop.run_job(self, c, "model.fit", {"name": "m", "scenes": self.ids, "max_pixels": 4000,
+                                                       "samples": 4})
+        rc = self.rsd_client(d)
+        gts = {}
+        for sid in self.ids:
+            res, arrays = rc.call_arrays("scene.gt", id=sid)
+            self.assertEqual(arrays["proxy_gt"].shape, (H, W))
+            gts[sid] = arrays
+
+        for gen, kind, version in [("naive", None, None), ("m", "physical", fit["version"])]:
+            with self.subTest(generator=gen):
+                res = c.call("augment.open", {"generator": gen, "batch": 4, "seed": 5})
+                self.assertEqual((res["batch"], res["width"], res["height"]), (4, W, H))
+                self.assertEqual(sorted(res["scenes"]), sorted(self.ids))
+                self.assertEqual(res["generator"]["name"], gen)
+                if kind:
+                    self.assertEqual((res["generator"]["kind"], res["generator"]["version"]), (kind, version))
+                self.assertEqual([(a["name"], a["dtype"], len(a["shape"])) for a in res["arrays"]], ARRAYS)
+                self.assertEqual(c.call("augment.close", {"stream": res["stream"]}),
+                                 {"stream": res["stream"], "batches": 0})
+
+                b = self.first(rc, gen, batch=4, seed=5)
+                self.assertEqual(b["index"], 0)
+                self.assertEqual([s["index"] for s in b["samples"]], [0, 1, 2, 3])
+                self.check_batch(b, 4, H, W, gts, ctx="(%s)" % gen)
+                # one stream per seed
+                again = self.first(rc, gen, batch=4, seed=5)
+                self.assertEqual(again["samples"], b["samples"])
+                for name, _, _ in ARRAYS:
+                    np.testing.assert_array_equal(again[name], b[name], "seed 5 twice: %s (%s)" % (name, gen))
+                other = self.first(rc, gen, batch=4, seed=6)
+                self.assertFalse(np.array_equal(other["depth"], b["depth"]), "seeds 5 and 6 gave the same depth")
+                # resized, and against the simulator's truth
+                small = self.first(rc, gen, batch=3, seed=5, width=128, height=96)
+                self.check_batch(small, 3, 96, 128, gts, ctx="(%s, 128x96)" % gen)
+                truth = self.first(rc, gen, batch=2, gt="truth", scenes=[self.ids[1]])
+                self.check_batch(truth, 2, H, W, gts, gt_key="truth", ctx="(%s, gt truth)" % gen)
+
+        # later batches: numbered on, the samples' indices go on; the arrays are the receive
+        # buffers themselves (writable views, no copy); the shared connection serves other
+        # calls between batches, while the generator's read-ahead augment.next is outstanding
+        bs = []
+        for b in rsd.augment_batches(rc, "naive", batch=2, seed=9, width=64, height=48, max_batches=3):
+            self.assertIn("version", rc.call("daemon.status"))
+            bs.append(b)
+        self.assertEqual([b["index"] for b in bs], [0, 1, 2])
+        self.assertEqual([s["index"] for b in bs for s in b["samples"]], list(range(6)))
+        for name, _, _ in ARRAYS:
+            a = bs[0][name]
+            self.assertTrue(a.flags.writeable and not a.flags.owndata and a.flags.c_contiguous, name)
+
+        # (d) two consumers, rank 0 and 1 of world 2, on connections of their own: disjoint
+        # samples, g = (batch index * batch + j) * world + rank, and sample g is the same
+        # sample as in the whole stream (world 1) of that seed
+        kw = dict(batch=4, seed=11, width=64, height=48)
+        ranks = [self.batches(d.sock, "naive", 3, rank=r, world=2, **kw) for r in (0, 1)]
+        got = {r: [s["index"] for b in ranks[r] for s in b["samples"]] for r in (0, 1)}
+        for r in (0, 1):
+            self.assertEqual(got[r], [(k * 4 + j) * 2 + r for k in range(3) for j in range(4)])
+        self.assertFalse(set(got[0]) & set(got[1]))
+        whole = self.batches(d.sock, "naive", 6, **kw)
+        by_g = {s["index"]: (b, j) for b in whole for j, s in enumerate(b["samples"])}
+        for r in (0, 1):
+            for b in ranks[r]:
+                for j, s in enumerate(b["samples"]):
+                    wb, wj = by_g[s["index"]]
+                    self.assertEqual(wb["samples"][wj]["scene"], s["scene"], s)
+                    np.testing.assert_array_equal(wb["depth"][wj], b["depth"][j], "sample %r" % s)
+
+    # -- (b) errors
+    def test_errors(self):
+        d = self.daemon()
+        unprocessed = self.record(d, frames=5)[0]
+        c = self.client(d)
+        naive = {"generator": "naive"}
+        self.assertCallFails(c, "augment.open", {"generator": "nope"}, NOT_FOUND)
+        self.assertCallFails(c, "augment.open", {"generator": "nope@2"}, NOT_FOUND)
+        self.assertCallFails(c, "augment.open", {}, INVALID_PARAMS, "generator")
+        for bad, param in [({"batch": 0}, "batch"), ({"batch": 65}, "batch"), ({"batch": "8"}, "batch"),
+                           ({"lookahead": 0}, "lookahead"), ({"lookahead": 17}, "lookahead"),
+                           ({"width": 64}, None), ({"height": 48}, None), ({"width": 0, "height": 48}, "width"),
+                           ({"gt": "median"}, "gt"), ({"world": 0}, "world"), ({"rank": 2, "world": 2}, "rank"),
+                           ({"rank": -1}, "rank"), ({"scenes": "1"}, "scenes"), ({"bogus": 1}, "bogus"),
+                           ({"batch": 64}, None)]:   # 64 x 424x240 x 13 bytes: above the 64 MiB a batch may have
+            self.assertCallFails(c, "augment.open", dict(naive, **bad), INVALID_PARAMS, param)
+        self.assertCallFails(c, "augment.open", dict(naive, scenes=[9999]), NOT_FOUND)
+        self.assertCallFails(c, "augment.open", dict(naive, scenes=[unprocessed]), INVALID_STATE)
+        self.assertCallFails(c, "augment.open", dict(naive, scenes=[self.ids[0], unprocessed]), INVALID_STATE)
+        # the client raises them as RpcError, on the first next()
+        rc = self.rsd_client(d)
+        it = rsd.augment_batches(rc, "nope")
+        with self.assertRaises(rsd.RpcError) as e:
+            next(it)
+        self.assertEqual((e.exception.code, e.exception.name), (NOT_FOUND, "not_found"))
+        with self.assertRaises(rsd.RpcError) as e:
+            next(rsd.augment_batches(d.sock, "naive", batch=0))
+        self.assertEqual(e.exception.code, INVALID_PARAMS)
+
+        self.assertCallFails(c, "augment.next", {}, INVALID_PARAMS, "stream")
+        self.assertCallFails(c, "augment.next", {"stream": 9999}, NOT_FOUND)
+        self.assertCallFails(c, "augment.close", {"stream": 9999}, NOT_FOUND)
+        # closed, and another connection's
+        s = c.call("augment.open", dict(naive, batch=2, width=64, height=48))["stream"]
+        for _ in range(2):
+            res, atts = c.call_with_attachments("augment.next", {"stream": s})
+            self.assertEqual([m["name"] for m, _ in atts], [n for n, _, _ in ARRAYS])
+        self.assertEqual(c.call("augment.close", {"stream": s}), {"stream": s, "batches": 2})
+        self.assertCallFails(c, "augment.next", {"stream": s}, NOT_FOUND)
+        self.assertCallFails(c, "augment.close", {"stream": s}, NOT_FOUND)
+        other = self.client(d)
+        s2 = other.call("augment.open", dict(naive, batch=2, width=64, height=48))["stream"]
+        self.assertCallFails(c, "augment.next", {"stream": s2}, NOT_FOUND)
+        self.assertCallFails(c, "augment.close", {"stream": s2}, NOT_FOUND)
+        self.assertEqual(other.call_with_attachments("augment.next", {"stream": s2})[0]["index"], 0)
+        # a generator that is closed early closes its stream, with its read-ahead request
+        # outstanding; the shared connection goes on
+        it = rsd.augment_batches(rc, "naive", batch=2, width=64, height=48)
+        sid = next(it)["stream"]
+        it.close()
+        with self.assertRaises(rsd.RpcError) as e:
+            rc.call("augment.next", stream=sid)
+        self.assertEqual(e.exception.code, NOT_FOUND)
+        self.assertIn("version", rc.call("daemon.status"))
+
+        # a second augment.next while one is pending: sent together right after the open,
+        # before the producer can have the first batch, then both answers read (matched by
+        # id: rsdd answers the second before the first, which waits for its batch)
+        outcomes = []
+        for attempt in range(5):
+            s = c.call("augment.open", dict(naive, batch=16, lookahead=1))["stream"]
+            ids = [c.new_id(), c.new_id()]
+            c.send_raw(b"".join(b'{"jsonrpc":"2.0","id":%d,"method":"augment.next","params":{"stream":%d}}\n'
+                                % (i, s) for i in ids))
+            by_id = {r.get("id"): r for r in self.read_responses(c, 2)}
+            self.assertEqual(sorted(by_id), ids, by_id)
+            r1, r2 = by_id[ids[0]], by_id[ids[1]]
+            self.assertIn("result", r1, r1)
+            self.assertEqual(r1["result"]["index"], 0)
+            outcomes.append("error" in r2)
+            if "error" in r2:
+                self.assertRpcError(r2, INVALID_STATE, id=ids[1])
+            else:
+                self.assertEqual(r2["result"]["index"], 1)
+            # the stream goes on
+            self.assertEqual(c.call_with_attachments("augment.next", {"stream": s})[0]["index"],
+                             1 if "error" in r2 else 2)
+            c.call("augment.close", {"stream": s})
+            if outcomes[-1]:
+                break
+        self.assertTrue(any(outcomes), "never -32005 for a second pending augment.next in %d tries" % len(outcomes))
+        c.call("daemon.status")
+
+    # -- (c) consumers that disconnect mid-stream
+    def test_consumers_that_vanish(self):
+        d = self.daemon()
+        status = self.client(d)
+        extra = self.client(d)
+        naive = {"generator": "naive", "batch": 8, "lookahead": 2}
+        conns = []
+        for i in range(8):
+            k = rsdtest.RpcClient(d.sock)
+            self.addCleanup(k.close)
+            conns.append((k, k.call("augment.open", naive)["stream"]))
+        self.assertCallFails(extra, "augment.open", naive, INVALID_STATE)   # at most 8
+
+        def opens():
+            resp = extra.request("augment.open", naive)
+            if "error" in resp:
+                self.assertRpcError(resp, INVALID_STATE)
+                return None
+            return resp["result"]["stream"]
+
+        for i, (k, s) in enumerate(conns):
+            way = i % 4
+            if way == 1:      # with a request outstanding
+                k.send_request("augment.next", {"stream": s})
+            elif way == 2:    # inside an answer's attachments
+                k.send_request("augment.next", {"stream": s})
+                k.read_line()
+                k.sock.recv(1000)
+            elif way == 3:    # after a batch, with the next one asked for
+                k.call_with_attachments("augment.next", {"stream": s})
+                k.send_request("augment.next", {"stream": s})
+            k.sock.shutdown(socket.SHUT_RDWR)
+            k.close()
+            self.assertIn("version", status.call("daemon.status"))
+            # its stream is gone: a slot is free again
+            s_new = rsdtest.poll_until(opens, what="a free stream after consumer %d disconnected" % i)
+            extra.call("augment.close", {"stream": s_new})
+
+        fresh = rsd.Client(d.sock, timeout=rsdtest.T_RPC)
+        self.addCleanup(fresh.close)
+        b = self.first(fresh, "naive", batch=2, width=64, height=48)
+        self.check_batch(b, 2, 48, 64)
+        self.assertIn("version", status.call("daemon.status"))
+
+    # -- (e) the PyTorch dataset
+    @unittest.skipUnless(HAVE_TORCH, NO_TORCH)
+    def test_torch_dataset(self):
+        d = self.daemon()
+        ds = rsd.torch.AugmentDataset(d.sock, "naive", batch=4, width=64, height=48, seed=2, max_batches=3)
+        ds = pickle.loads(pickle.dumps(ds))   # no connection before __iter__
+        loader = torch.utils.data.DataLoader(ds, batch_size=4, num_workers=2)
+        seen = []
+        for item in loader:
+            self.assertEqual((item["depth"].dtype, tuple(item["depth"].shape)), (torch.float32, (4, 1, 48, 64)))
+            self.assertEqual((item["clean"].dtype, tuple(item["clean"].shape)), (torch.float32, (4, 1, 48, 64)))
+            self.assertEqual((item["color"].dtype, tuple(item["color"].shape)), (torch.float32, (4, 3, 48, 64)))
+            self.assertEqual((item["valid"].dtype, tuple(item["valid"].shape)), (torch.bool, (4, 1, 48, 64)))
+            self.assertGreaterEqual(float(item["color"].min()), 0.0)
+            self.assertLessEqual(float(item["color"].max()), 1.0)
+            self.assertTrue(torch.equal(item["valid"], item["depth"] > 0))
+            self.assertFalse(bool(item["depth"][item["clean"] == 0].any()))
+            for sid in item["scene"].tolist():
+                self.assertIn(sid, self.ids)
+            seen.append(item["index"].tolist())
+        flat = [g for b in seen for g in b]
+        self.assertEqual(len(seen), 6)                      # 2 workers x 3 transfers of 4
+        self.assertEqual(len(flat), len(set(flat)), seen)   # the workers never share a sample
+        self.assertEqual(sorted(flat), list(range(24)))     # worker w: g = 2k + w
+        for b in seen:
+            self.assertEqual(len({g % 2 for g in b}), 1, seen)   # each batch from one worker
+        # in the main process, as rank 1 of 2: the odd samples
+        it = iter(rsd.torch.AugmentDataset(d.sock, "naive", batch=2, width=32, height=24, seed=2,
+                                           rank=1, world=2))
+        items = [next(it) for _ in range(5)]
+        it.close()
+        self.assertEqual([x["index"] for x in items], [1, 3, 5, 7, 9])
+
+    # -- (f) the example training script
+    @unittest.skipUnless(HAVE_TORCH, NO_TORCH)
+    def test_example_script(self):
+        d = self.daemon()
+        env = dict(os.environ)
+        env.pop("RSD_SOCKET", None)
+        h = subprocess.run([sys.executable, EXAMPLE, "--help"], capture_output=True, text=True, timeout=60)
+        self.assertEqual(h.returncode, 0, h.stderr)
+        for word in ("--socket", "--generator", "--size", "--steps", "exit status"):
+            self.assertIn(word, h.stdout)
+        p = subprocess.run([sys.executable, EXAMPLE, "--socket", d.sock, "--steps", "30", "--size", "64x48",
+                            "--log-every", "10"], capture_output=True, text=True, timeout=120, env=env)
+        out = "exit %d\nstdout:\n%s\nstderr:\n%s" % (p.returncode, p.stdout, p.stderr)
+        self.assertEqual(p.returncode, 0, out)
+        self.assertEqual(len([l for l in p.stdout.splitlines() if l.startswith("step ")]), 3, out)
+        self.assertIn("the network beats its noisy input", p.stdout, out)
+        bad = subprocess.run([sys.executable, EXAMPLE, "--socket", d.sock, "--generator", "nope", "--steps", "1"],
+                             capture_output=True, text=True, timeout=60, env=env)
+        self.assertEqual(bad.returncode, 1, bad.stderr)
+        self.assertIn("-32001", bad.stderr)
+
+
+if __name__ == "__main__":
+    rsdtest.main()
