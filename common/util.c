@@ -2,6 +2,7 @@
 
 #include <errno.h>
 #include <fcntl.h>
+#include <libgen.h>
 #include <limits.h>
 #include <math.h>
 #include <stdio.h>
@@ -67,6 +68,19 @@ int rsd_write_file_atomic(const char *path, const void *data, size_t len) {
         if (r < 0)
                 unlink(tmp);
         free(tmp);
+        if (r < 0)
+                return r;
+        /* the rename is durable only once the directory entry is */
+        char *dir = strdup(path);
+        if (!dir)
+                return -ENOMEM;
+        int dfd = open(dirname(dir), O_RDONLY | O_DIRECTORY | O_CLOEXEC);
+        free(dir);
+        if (dfd < 0)
+                return -errno;
+        if (fsync(dfd) < 0)
+                r = -errno;
+        close(dfd);
         return r;
 }
 

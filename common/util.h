@@ -10,6 +10,7 @@ double rsd_wall_time(void);         /* seconds since the epoch, CLOCK_REALTIME *
 void rsd_format_iso8601(double t, char *buf, size_t n);
 
 /* Write a whole buffer to path atomically: temp file, fsync, rename. */
+/* path.tmp.PID, fsync, rename over path, fsync the directory. */
 int rsd_write_file_atomic(const char *path, const void *data, size_t len);
 /* mkdir -p with mode. */
 int rsd_mkdir_p(const char *path, unsigned mode);

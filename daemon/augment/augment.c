@@ -707,14 +707,22 @@ fail:
         return k;
 }
 
-int rsd_rpc_augment_next(rsd_daemon *d, rsd_client *c, const cJSON *params, rsd_reply *r) {
+/* The stream a request names, on this connection; NULL after an error reply. */
+static aug_stream *stream_param(rsd_daemon *d, rsd_client *c, const cJSON *params, rsd_reply *r) {
         int64_t id;
         if (rsd_rpc_param_int(r, params, "stream", true, 0, 1, INT64_MAX, &id) < 0)
-                return r->error_code;
+                return NULL;
         aug_stream *s = d->augment ? find(d->augment, c, id) : NULL;
         if (!s)
-                return rsd_reply_error(r, RSD_RPC_NOT_FOUND, "no augmentation stream %" PRId64 " on this connection",
-                                       id);
+                rsd_reply_error(r, RSD_RPC_NOT_FOUND, "no augmentation stream %" PRId64 " on this connection", id);
+        return s;
+}
+
+int rsd_rpc_augment_next(rsd_daemon *d, rsd_client *c, const cJSON *params, rsd_reply *r) {
+        aug_stream *s = stream_param(d, c, params, r);
+        if (!s)
+                return r->error_code;
+        int64_t id = s->id;
         if (s->waiting)
                 return rsd_reply_error(r, RSD_RPC_INVALID_STATE, "an augment.next of stream %" PRId64 " is pending",
                                        id);
@@ -738,15 +746,11 @@ int rsd_rpc_augment_next(rsd_daemon *d, rsd_client *c, const cJSON *params, rsd_
 }
 
 int rsd_rpc_augment_close(rsd_daemon *d, rsd_client *c, const cJSON *params, rsd_reply *r) {
-        int64_t id;
-        if (rsd_rpc_param_int(r, params, "stream", true, 0, 1, INT64_MAX, &id) < 0)
-                return r->error_code;
-        aug_stream *s = d->augment ? find(d->augment, c, id) : NULL;
+        aug_stream *s = stream_param(d, c, params, r);
         if (!s)
-                return rsd_reply_error(r, RSD_RPC_NOT_FOUND, "no augmentation stream %" PRId64 " on this connection",
-                                       id);
+                return r->error_code;
         r->result = cJSON_CreateObject();
-        cJSON_AddNumberToObject(r->result, "stream", (double)id);
+        cJSON_AddNumberToObject(r->result, "stream", (double)s->id);
         cJSON_AddNumberToObject(r->result, "batches", (double)s->delivered);
         stream_close(d->augment, s, "closed by augment.close");
         return 0;

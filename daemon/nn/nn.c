@@ -15,6 +15,8 @@
 
 #include "daemon/nn/nn.h"
 
+#include "common/util.h"
+
 #define POOL_MAX 64
 #define POOL_NICE 10
 /* A GEMM is split over the pool when it has at least this many flops (below, the fork costs
@@ -275,50 +277,5 @@ void rsd_nn_arena_free(rsd_nn_arena *a) {
 }
 
 int rsd_nn_write_file_atomic(const char *path, const void *buf, size_t len) {
-        char *tmp = NULL, *dir = NULL;
-        if (asprintf(&tmp, "%s.tmp", path) < 0)
-                return -ENOMEM;
-        int r = 0;
-        int fd = open(tmp, O_WRONLY | O_CREAT | O_TRUNC | O_CLOEXEC, 0644);
-        if (fd < 0) {
-                r = -errno;
-                free(tmp);
-                return r;
-        }
-        const char *p = buf;
-        for (size_t left = len; left > 0;) {
-                ssize_t w = write(fd, p, left);
-                if (w < 0) {
-                        if (errno == EINTR)
-                                continue;
-                        r = -errno;
-                        break;
-                }
-                p += w;
-                left -= (size_t)w;
-        }
-        if (r == 0 && fsync(fd) < 0)
-                r = -errno;
-        if (close(fd) < 0 && r == 0)
-                r = -errno;
-        if (r == 0 && rename(tmp, path) < 0)
-                r = -errno;
-        if (r < 0) {
-                unlink(tmp);
-                free(tmp);
-                return r;
-        }
-        free(tmp);
-        /* The rename is durable only once the directory entry is. */
-        dir = strdup(path);
-        if (!dir)
-                return -ENOMEM;
-        int dfd = open(dirname(dir), O_RDONLY | O_DIRECTORY | O_CLOEXEC);
-        free(dir);
-        if (dfd < 0)
-                return -errno;
-        if (fsync(dfd) < 0)
-                r = -errno;
-        close(dfd);
-        return r;
+        return rsd_write_file_atomic(path, buf, len);
 }
