@@ -4,6 +4,7 @@
  * an AVX2 clone (CLONES), picked at load time. */
 #pragma GCC optimize("O3")
 #include <errno.h>
+#include <math.h>
 #include <string.h>
 
 #include "daemon/nn/conv.h"
@@ -17,12 +18,34 @@
 /* Stride 2 splits each big-side row into its even and odd pixels, on the stack, up to this
  * width (wider rows take the general loop). */
 #define PHASE_MAX_W 2048
+/* The transposed convolution's forward runs its GEMM over bands of output channels whose
+ * rows of the column matrix come to about this many floats (at least BAND_MIN_ROWS rows,
+ * for the GEMM's sake), so that col2im reads them back from cache rather than memory. */
+#define BAND_FLOATS ((size_t)1 << 19)
+#define BAND_MIN_ROWS 64
 
 #if defined(__x86_64__) && defined(__GNUC__) && !defined(__clang__)
 #define CLONES __attribute__((target_clones("avx2", "default")))
 #else
 #define CLONES
 #endif
+
+/* One run of channel c's values through the epilogue (vectorisable: no branches but the
+ * selects). */
+static inline void ep_run(const rsd_conv_epilogue *ep, int c, float *d, size_t n) {
+        float a = ep->scale ? ep->scale[c] : 1.0f, b = ep->shift ? ep->shift[c] : 0.0f, leak = ep->leak;
+        if (ep->act == RSD_CONV_ACT_LRELU)
+                for (size_t i = 0; i < n; i++) {
+                        float v = a * d[i] + b;
+                        d[i] = v > 0 ? v : leak * v;
+                }
+        else if (ep->act == RSD_CONV_ACT_TANH)
+                for (size_t i = 0; i < n; i++)
+                        d[i] = tanhf(a * d[i] + b);
+        else if (ep->scale || ep->shift)
+                for (size_t i = 0; i < n; i++)
+                        d[i] = a * d[i] + b;
+}
 
 int rsd_conv_shape_conv(rsd_conv_shape *s, int n, int cin, int cout, int h, int w, int k, int stride, int pad) {
         if (n < 1 || cin < 1 || cout < 1 || k < 1 || stride < 1 || pad < 0 || h + 2 * pad < k || w + 2 * pad < k)
@@ -80,6 +103,9 @@ typedef struct col_job {
         size_t ld;              /* columns of col: tile × small pixels */
         bool overwrite;         /* col2im: the big side is set, not added to (+ bias if any) */
         const float *bias;
+        int c0, nc;             /* col2im: col holds channels [c0, c0 + nc) only */
+        const rsd_conv_epilogue *ep;    /* col2im with overwrite: applied to each value set */
+        int oh0, oh1;           /* im2col: only the columns of small-side rows [oh0, oh1) */
 } col_job;
 
 /* The range of ow whose input column ow·stride − pad + kw is inside [0, w). */
@@ -101,7 +127,7 @@ CLONES static void im2col_item_s2(const col_job *j, const float *img, float *col
         int k = s->k, p = s->pad, wo = s->wo;
         float ev[PHASE_MAX_W / 2 + 1], od[PHASE_MAX_W / 2 + 1];
         for (int kh = 0; kh < k; kh++)
-                for (int oh = 0; oh < s->ho; oh++) {
+                for (int oh = j->oh0; oh < j->oh1; oh++) {
                         int ih = oh * 2 - p + kh;
                         float *d0 = col0 + (size_t)kh * k * j->ld + (size_t)oh * wo;
                         if (ih < 0 || ih >= s->h) {
@@ -145,7 +171,7 @@ CLONES static void im2col_item(void *ctx, int item) {
                         float *row = j->col + ((size_t)(c * k + kh) * k + kw) * j->ld + t * hw;
                         int lo, hi;
                         valid_range(s->w, s->wo, st, p, kw, &lo, &hi);
-                        for (int oh = 0; oh < s->ho; oh++) {
+                        for (int oh = j->oh0; oh < j->oh1; oh++) {
                                 float *d = row + (size_t)oh * s->wo;
                                 int ih = oh * st - p + kh;
                                 if (ih < 0 || ih >= s->h) {
@@ -172,7 +198,7 @@ CLONES static void im2col_item(void *ctx, int item) {
 
 /* Stride 2: big-side row ih gathers, from every (kh, kw) whose taps land on it, into its even
  * and odd pixels (contiguous adds), then is interleaved into the image once. */
-CLONES static void col2im_item_s2(const col_job *j, float *img, const float *col0, float bias) {
+CLONES static void col2im_item_s2(const col_job *j, float *img, const float *col0, float bias, int ch) {
         const rsd_conv_shape *s = j->s;
         int k = s->k, p = s->pad, wo = s->wo, ne = (s->w + 1) / 2, no = s->w / 2;
         float ev[PHASE_MAX_W / 2 + 1], od[PHASE_MAX_W / 2 + 1];
@@ -203,6 +229,8 @@ CLONES static void col2im_item_s2(const col_job *j, float *img, const float *col
                         }
                         if (ne > no)
                                 dst[s->w - 1] = ev[no] + bias;
+                        if (j->ep)
+                                ep_run(j->ep, ch, dst, (size_t)s->w);
                 } else {
                         for (int i = 0; i < no; i++) {
                                 dst[2 * i] += ev[i];
@@ -217,19 +245,19 @@ CLONES static void col2im_item_s2(const col_job *j, float *img, const float *col
 CLONES static void col2im_item(void *ctx, int item) {
         const col_job *j = ctx;
         const rsd_conv_shape *s = j->s;
-        int t = item / j->c, c = item % j->c, k = s->k, st = s->stride, p = s->pad;
+        int t = item / j->nc, cl = item % j->nc, c = j->c0 + cl, k = s->k, st = s->stride, p = s->pad;
         size_t hw = (size_t)s->ho * s->wo, big = (size_t)s->h * s->w;
         float *img = j->big + ((size_t)t * j->c + c) * big;
         float bias = j->overwrite && j->bias ? j->bias[c] : 0;
         if (st == 2 && s->w <= PHASE_MAX_W) {
-                col2im_item_s2(j, img, j->col + (size_t)c * k * k * j->ld + t * hw, bias);
+                col2im_item_s2(j, img, j->col + (size_t)cl * k * k * j->ld + t * hw, bias, c);
                 return;
         }
         if (j->overwrite)
                 memset(img, 0, sizeof(float) * big);
         for (int kh = 0; kh < k; kh++)
                 for (int kw = 0; kw < k; kw++) {
-                        const float *row = j->col + ((size_t)(c * k + kh) * k + kw) * j->ld + t * hw;
+                        const float *row = j->col + ((size_t)(cl * k + kh) * k + kw) * j->ld + t * hw;
                         int lo, hi;
                         valid_range(s->w, s->wo, st, p, kw, &lo, &hi);
                         for (int oh = 0; oh < s->ho; oh++) {
@@ -250,18 +278,26 @@ CLONES static void col2im_item(void *ctx, int item) {
         if (bias != 0)
                 for (size_t i = 0; i < big; i++)
                         img[i] += bias;
+        if (j->overwrite && j->ep)
+                ep_run(j->ep, c, img, big);
 }
 
 static void im2col(const rsd_conv_shape *s, int c, const float *big, int tile, float *col) {
-        col_job j = { s, c, (float *)big, col, (size_t)tile * s->ho * s->wo, false, NULL };
+        col_job j = { s, c, (float *)big, col, (size_t)tile * s->ho * s->wo, false, NULL, 0, c, NULL, 0, s->ho };
         rsd_nn_parallel_for(tile * c, im2col_item, &j);
 }
 
-/* overwrite: set the tile's images (plus bias, may be NULL) instead of adding to them. */
+/* overwrite: set the tile's images (plus bias, may be NULL; then ep, may be NULL) instead of
+ * adding to them. col holds channels [c0, c0 + nc) of the c. */
+static void col2im_band(const rsd_conv_shape *s, int c, int c0, int nc, float *big, int tile, const float *col,
+                        size_t ld, bool overwrite, const float *bias, const rsd_conv_epilogue *ep) {
+        col_job j = { s, c, big, (float *)col, ld, overwrite, bias, c0, nc, ep, 0, s->ho };
+        rsd_nn_parallel_for(tile * nc, col2im_item, &j);
+}
+
 static void col2im(const rsd_conv_shape *s, int c, float *big, int tile, const float *col, bool overwrite,
                    const float *bias) {
-        col_job j = { s, c, big, (float *)col, (size_t)tile * s->ho * s->wo, overwrite, bias };
-        rsd_nn_parallel_for(tile * c, col2im_item, &j);
+        col2im_band(s, c, 0, c, big, tile, col, (size_t)tile * s->ho * s->wo, overwrite, bias, NULL);
 }
 
 /* Tile layout [c][t·hw + pixel] ↔ NCHW [t][c][pixel], one pool item per (sample, channel). */
@@ -272,6 +308,7 @@ typedef struct move_job {
         int tile, c;
         size_t hw;
         bool add;
+        const rsd_conv_epilogue *ep;
 } move_job;
 
 static void gather_item(void *ctx, int item) {
@@ -294,28 +331,39 @@ CLONES static void scatter_item(void *ctx, int item) {
                         d[i] = a[i] + j->bias[ch];
         else
                 memcpy(d, a, sizeof(float) * j->hw);
+        if (j->ep)
+                ep_run(j->ep, ch, d, j->hw);
 }
 
 static void gather(const float *src, int tile, int c, size_t hw, float *dst) {
-        move_job j = { src, dst, NULL, tile, c, hw, false };
+        move_job j = { src, dst, NULL, tile, c, hw, false, NULL };
         rsd_nn_parallel_for(tile * c, gather_item, &j);
 }
 
-/* dst = src (+ bias per channel), or dst += src. */
-static void scatter(const float *src, int tile, int c, size_t hw, float *dst, bool add, const float *bias) {
-        move_job j = { src, dst, bias, tile, c, hw, add };
+/* dst = src (+ bias per channel, then ep), or dst += src. */
+static void scatter(const float *src, int tile, int c, size_t hw, float *dst, bool add, const float *bias,
+                    const rsd_conv_epilogue *ep) {
+        move_job j = { src, dst, bias, tile, c, hw, add, ep };
         rsd_nn_parallel_for(tile * c, scatter_item, &j);
 }
 
 CLONES static void add_bias_item(void *ctx, int item) {
         const move_job *j = ctx;
-        float *d = j->dst + (size_t)item * j->hw, v = j->bias[item % j->c];
-        for (size_t p = 0; p < j->hw; p++)
-                d[p] += v;
+        float *d = j->dst + (size_t)item * j->hw;
+        if (j->bias) {
+                float v = j->bias[item % j->c];
+                for (size_t p = 0; p < j->hw; p++)
+                        d[p] += v;
+        }
+        if (j->ep)
+                ep_run(j->ep, item % j->c, d, j->hw);
 }
 
-static void add_bias(float *y, int n, int c, size_t hw, const float *b) {
-        move_job j = { NULL, y, b, n, c, hw, true };
+/* y += bias (may be NULL), then ep (may be NULL). */
+static void add_bias(float *y, int n, int c, size_t hw, const float *b, const rsd_conv_epilogue *ep) {
+        if (!b && !ep)
+                return;
+        move_job j = { NULL, y, b, n, c, hw, true, ep };
         rsd_nn_parallel_for(n * c, add_bias_item, &j);
 }
 
@@ -352,8 +400,56 @@ static void sum_bias(const float *dy, int n, int c, size_t hw, float *db) {
 
 void rsd_conv2d_forward(const rsd_conv_shape *s, const float *x, const float *w, const float *b, float *y,
                         const rsd_conv_scratch *ws) {
+        rsd_conv2d_forward_ep(s, x, w, b, y, ws, NULL);
+}
+
+/* One band of a sample's small-side rows: their columns of im2col, the GEMM straight into
+ * y (row stride hw), bias and ep, all in one pool item while the band is in cache. */
+typedef struct conv_job {
+        const rsd_conv_shape *s;
+        const float *x, *w, *b;
+        float *y, *col;
+        const rsd_conv_epilogue *ep;
+        int rb;
+} conv_job;
+
+static void conv_band(void *ctx, int i) {
+        const conv_job *j = ctx;
+        const rsd_conv_shape *s = j->s;
+        int hw = s->ho * s->wo, oh0 = i * j->rb, oh1 = oh0 + j->rb < s->ho ? oh0 + j->rb : s->ho;
+        int cols = (oh1 - oh0) * s->wo, rows = (int)col_rows(s, false);
+        col_job cj = { s, s->cin, (float *)j->x, j->col, (size_t)hw, false, NULL, 0, s->cin, NULL, oh0, oh1 };
+        for (int c = 0; c < s->cin; c++)
+                im2col_item(&cj, c);
+        size_t off = (size_t)oh0 * s->wo;
+        rsd_nn_gemm(false, false, s->cout, cols, rows, 1.0f, j->w, rows, j->col + off, hw, 0.0f, j->y + off, hw);
+        for (int c = 0; c < s->cout; c++) {
+                float *d = j->y + (size_t)c * hw + off;
+                if (j->b)
+                        for (int p = 0; p < cols; p++)
+                                d[p] += j->b[c];
+                if (j->ep)
+                        ep_run(j->ep, c, d, (size_t)cols);
+        }
+}
+
+void rsd_conv2d_forward_ep(const rsd_conv_shape *s, const float *x, const float *w, const float *b, float *y,
+                           const rsd_conv_scratch *ws, const rsd_conv_epilogue *ep) {
         size_t hw = (size_t)s->ho * s->wo, big = (size_t)s->h * s->w, rows = col_rows(s, false);
         int tile = pick_tile(s, false);
+        /* A tile of one sample: bands of its small-side rows, one pool item each, when there
+         * are enough for every thread (two a thread). */
+        size_t rb = BAND_FLOATS / (rows * s->wo), rbmin = (BAND_MIN_ROWS + s->wo - 1) / s->wo;
+        rb = rb > rbmin ? rb : rbmin;
+        int nb = (int)((s->ho + rb - 1) / rb);
+        if (tile == 1 && nb >= 2 * rsd_nn_threads()) {
+                for (int i = 0; i < s->n; i++) {
+                        conv_job j = { s, x + (size_t)i * s->cin * big, w, b, y + (size_t)i * s->cout * hw, ws->col, ep,
+                                       (int)rb };
+                        rsd_nn_parallel_for(nb, conv_band, &j);
+                }
+                return;
+        }
         for (int t0 = 0; t0 < s->n; t0 += tile) {
                 int tn = s->n - t0 < tile ? s->n - t0 : tile;
                 int ld = (int)(tn * hw);
@@ -361,9 +457,9 @@ void rsd_conv2d_forward(const rsd_conv_shape *s, const float *x, const float *w,
                 float *out = tn == 1 ? y + (size_t)t0 * s->cout * hw : ws->tmp;
                 rsd_nn_gemm(false, false, s->cout, ld, (int)rows, 1.0f, w, (int)rows, ws->col, ld, 0.0f, out, ld);
                 if (tn > 1)
-                        scatter(ws->tmp, tn, s->cout, hw, y + (size_t)t0 * s->cout * hw, false, b);
-                else if (b)
-                        add_bias(out, 1, s->cout, hw, b);
+                        scatter(ws->tmp, tn, s->cout, hw, y + (size_t)t0 * s->cout * hw, false, b, ep);
+                else
+                        add_bias(out, 1, s->cout, hw, b, ep);
         }
 }
 
@@ -394,7 +490,33 @@ void rsd_conv2d_backward(const rsd_conv_shape *s, const float *x, const float *w
 
 void rsd_convT_forward(const rsd_conv_shape *s, const float *x, const float *w, const float *b, float *y,
                        const rsd_conv_scratch *ws) {
-        size_t hw = (size_t)s->ho * s->wo, big = (size_t)s->h * s->w, rows = col_rows(s, true);
+        rsd_convT_forward_ep(s, x, w, b, y, ws, NULL);
+}
+
+/* One band of output channels of a tile: its rows of Wᵀ·x into its own rows of col (the
+ * layout of the whole column matrix, so bands never share scratch), then col2im of them. */
+typedef struct convT_job {
+        const rsd_conv_shape *s;
+        const float *in, *w, *b;
+        float *y, *col;
+        const rsd_conv_epilogue *ep;
+        int tn, ld, cb;
+} convT_job;
+
+static void convT_band(void *ctx, int i) {
+        const convT_job *j = ctx;
+        const rsd_conv_shape *s = j->s;
+        size_t kk = (size_t)s->k * s->k;
+        int c0 = i * j->cb, nc = s->cout - c0 < j->cb ? s->cout - c0 : j->cb;
+        float *col = j->col + (size_t)c0 * kk * j->ld;
+        rsd_nn_gemm(true, false, (int)(nc * kk), j->ld, s->cin, 1.0f, j->w + c0 * kk, (int)(s->cout * kk), j->in, j->ld,
+                    0.0f, col, j->ld);
+        col2im_band(s, s->cout, c0, nc, j->y, j->tn, col, (size_t)j->ld, true, j->b, j->ep);
+}
+
+void rsd_convT_forward_ep(const rsd_conv_shape *s, const float *x, const float *w, const float *b, float *y,
+                          const rsd_conv_scratch *ws, const rsd_conv_epilogue *ep) {
+        size_t hw = (size_t)s->ho * s->wo, big = (size_t)s->h * s->w, kk = (size_t)s->k * s->k;
         int tile = pick_tile(s, true);
         for (int t0 = 0; t0 < s->n; t0 += tile) {
                 int tn = s->n - t0 < tile ? s->n - t0 : tile;
@@ -404,8 +526,19 @@ void rsd_convT_forward(const rsd_conv_shape *s, const float *x, const float *w, 
                         gather(in, tn, s->cin, hw, ws->tmp);
                         in = ws->tmp;
                 }
-                rsd_nn_gemm(true, false, (int)rows, ld, s->cin, 1.0f, w, (int)rows, in, ld, 0.0f, ws->col, ld);
-                col2im(s, s->cout, y + (size_t)t0 * s->cout * big, tn, ws->col, true, b);
+                /* Channels a band: their k² rows each of the column matrix, ~BAND_FLOATS. */
+                size_t cb = BAND_FLOATS / (kk * ld), cmin = (BAND_MIN_ROWS + kk - 1) / kk;
+                cb = cb > cmin ? cb : cmin;
+                cb = cb < (size_t)s->cout ? cb : (size_t)s->cout;
+                int nb = (int)((s->cout + cb - 1) / cb);
+                convT_job j = { s, in, w, b, y + (size_t)t0 * s->cout * big, ws->col, ep, tn, ld, (int)cb };
+                /* Enough bands for every thread: a band each, whole (one fork per tile, each
+                 * band's rows hot in its own core's cache). Else band after band, each split. */
+                if (nb >= 2 * rsd_nn_threads())
+                        rsd_nn_parallel_for(nb, convT_band, &j);
+                else
+                        for (int i = 0; i < nb; i++)
+                                convT_band(&j, i);
         }
 }
 
@@ -431,7 +564,7 @@ void rsd_convT_backward(const rsd_conv_shape *s, const float *x, const float *w,
                                 /* tmp held the gathered input, which dW has consumed. */
                                 rsd_nn_gemm(false, false, s->cin, ld, (int)rows, 1.0f, w, (int)rows, ws->col, ld, 0.0f,
                                             ws->tmp, ld);
-                                scatter(ws->tmp, tn, s->cin, hw, dx + (size_t)t0 * s->cin * hw, true, NULL);
+                                scatter(ws->tmp, tn, s->cin, hw, dx + (size_t)t0 * s->cin * hw, true, NULL, NULL);
                         }
                 }
         }

@@ -5,7 +5,9 @@
  * convT [cin, cout, k, k].
  *
  * The fast path: im2col/col2im over a tile of samples into the caller's scratch, then one
- * GEMM per tile (rsd_nn_gemm), so small deep layers still give GEMMs wide in N. The naive
+ * GEMM per tile (rsd_nn_gemm), so small deep layers still give GEMMs wide in N. The
+ * transposed convolution's forward runs its GEMM per band of output channels, whose rows of
+ * the column matrix col2im then reads back from cache. The naive
  * direct loops are kept as the test oracle. Backward functions ACCUMULATE into dx, dw, db
  * (the caller zeroes), so a tensor feeding two layers sums both gradients. */
 #pragma once
@@ -49,6 +51,23 @@ void rsd_convT_forward(const rsd_conv_shape *s, const float *x, const float *w, 
                        const rsd_conv_scratch *ws);
 void rsd_convT_backward(const rsd_conv_shape *s, const float *x, const float *w, const float *dy, float *dx,
                         float *dw, float *db, const rsd_conv_scratch *ws);
+
+/* What the forward functions may apply to each output value v of channel c as they write it,
+ * while it is still in cache: y = act(scale[c]·v + shift[c]) (v includes the bias). An
+ * inference-mode batch norm with its leaky ReLU, or tanh, then costs no pass of its own.
+ * scale and shift NULL: 1 and 0. */
+enum { RSD_CONV_ACT_NONE, RSD_CONV_ACT_LRELU, RSD_CONV_ACT_TANH };
+typedef struct rsd_conv_epilogue {
+        const float *scale, *shift;
+        int act;
+        float leak;
+} rsd_conv_epilogue;
+
+/* As rsd_conv2d_forward and rsd_convT_forward, then ep (NULL: none) on every output value. */
+void rsd_conv2d_forward_ep(const rsd_conv_shape *s, const float *x, const float *w, const float *b, float *y,
+                           const rsd_conv_scratch *ws, const rsd_conv_epilogue *ep);
+void rsd_convT_forward_ep(const rsd_conv_shape *s, const float *x, const float *w, const float *b, float *y,
+                          const rsd_conv_scratch *ws, const rsd_conv_epilogue *ep);
 
 /* The direct loops, same contracts. */
 void rsd_conv2d_forward_naive(const rsd_conv_shape *s, const float *x, const float *w, const float *b, float *y);

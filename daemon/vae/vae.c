@@ -48,6 +48,7 @@ typedef struct block {
         int w, b, gamma, beta, rm, rv;  /* tensor indices, -1 where absent */
         int64_t tracked;        /* BN num_batches_tracked */
         float *x, *y, *mean, *invstd;
+        float *scale, *shift;   /* inference: BN on running statistics as y = scale·x + shift */
 } block;
 
 typedef struct tensor {
@@ -271,6 +272,8 @@ static void plan_activations(rsd_vae *v) {
                 if (b->act == ACT_BN_LRELU) {
                         b->mean = rsd_nn_arena_take(a, b->s.cout);
                         b->invstd = rsd_nn_arena_take(a, b->s.cout);
+                        b->scale = rsd_nn_arena_take(a, b->s.cout);
+                        b->shift = rsd_nn_arena_take(a, b->s.cout);
                 }
                 if (cnt > v->gmax)
                         v->gmax = cnt;
@@ -321,7 +324,11 @@ static void init_weights(rsd_vae *v, uint64_t seed) {
                  * encoder exists (an inference-only model from the same seed). */
                 rsd_rng r;
                 rsd_rng_seed(&r, rsd_hash64(seed ^ rsd_hash64((uint64_t)i + 1)));
-                fill_gauss(&r, v->t[b->w].pub.data, v->t[b->w].count, 0.0f, 0.02f);
+                /* enc_logvar starts at 0 (log σ² = 0 for every input): with its fan-in of
+                 * enc[4]·b² (16384 at 256) N(0, 0.02) gives |log σ²| up to ~7 before any step,
+                 * and Adam's first step (every weight by ~lr) takes it to ~25 and KL to 1e9. */
+                if (i != B_LOGVAR)
+                        fill_gauss(&r, v->t[b->w].pub.data, v->t[b->w].count, 0.0f, 0.02f);
                 if (b->gamma >= 0)
                         fill_gauss(&r, v->t[b->gamma].pub.data, v->t[b->gamma].count, 1.0f, 0.02f);
                 /* BN bias and conv biases stay 0; running_var starts at 1 as in PyTorch. */
@@ -477,23 +484,33 @@ static float *G(rsd_vae *v, int idx) {
 static void block_forward(rsd_vae *v, block *b, const float *in, int n, bool train) {
         rsd_conv_shape s = b->s;
         s.n = n;
-        if (b->transposed)
-                rsd_convT_forward(&s, in, P(v, b->w), P(v, b->b), b->x, &v->ws);
-        else
-                rsd_conv2d_forward(&s, in, P(v, b->w), P(v, b->b), b->x, &v->ws);
-        size_t hw = b->transposed ? (size_t)s.h * s.w : (size_t)s.ho * s.wo;
-        if (b->act == ACT_BN_LRELU) {
-                if (train) {
-                        rsd_bn_lrelu_forward_train(n, s.cout, hw, b->x, P(v, b->gamma), P(v, b->beta), v->cfg.bn_eps,
-                                                   v->cfg.bn_momentum, v->cfg.leak, P(v, b->rm), P(v, b->rv), b->mean,
-                                                   b->invstd, b->y);
-                        b->tracked++;
-                } else {
-                        rsd_bn_lrelu_forward_infer(n, s.cout, hw, b->x, P(v, b->gamma), P(v, b->beta), P(v, b->rm),
-                                                   P(v, b->rv), v->cfg.bn_eps, v->cfg.leak, b->y);
+        /* Applied by the convolution as it writes each value, into y: tanh always (its backward
+         * needs only its output), BN + leaky ReLU in inference only (training's backward needs
+         * the conv's output x, and batch statistics need all of it first). On running
+         * statistics BN is per-channel affine, computed as rsd_bn_lrelu_forward_infer does. */
+        rsd_conv_epilogue ep = { .act = RSD_CONV_ACT_TANH };
+        bool fused = b->act == ACT_TANH || (b->act == ACT_BN_LRELU && !train);
+        if (b->act == ACT_BN_LRELU && !train) {
+                const float *g = P(v, b->gamma), *be = P(v, b->beta), *rm = P(v, b->rm), *rv = P(v, b->rv);
+                for (int c = 0; c < s.cout; c++) {
+                        float inv = (float)(1.0 / sqrt((double)rv[c] + v->cfg.bn_eps));
+                        b->scale[c] = g[c] * inv;
+                        b->shift[c] = be[c] - rm[c] * b->scale[c];
                 }
-        } else if (b->act == ACT_TANH) {
-                rsd_tanh_forward((size_t)n * s.cout * hw, b->x, b->y);
+                ep = (rsd_conv_epilogue){ .scale = b->scale, .shift = b->shift, .act = RSD_CONV_ACT_LRELU,
+                                          .leak = v->cfg.leak };
+        }
+        float *out = fused ? b->y : b->x;
+        if (b->transposed)
+                rsd_convT_forward_ep(&s, in, P(v, b->w), P(v, b->b), out, &v->ws, fused ? &ep : NULL);
+        else
+                rsd_conv2d_forward_ep(&s, in, P(v, b->w), P(v, b->b), out, &v->ws, fused ? &ep : NULL);
+        if (b->act == ACT_BN_LRELU && train) {
+                size_t hw = b->transposed ? (size_t)s.h * s.w : (size_t)s.ho * s.wo;
+                rsd_bn_lrelu_forward_train(n, s.cout, hw, b->x, P(v, b->gamma), P(v, b->beta), v->cfg.bn_eps,
+                                           v->cfg.bn_momentum, v->cfg.leak, P(v, b->rm), P(v, b->rv), b->mean,
+                                           b->invstd, b->y);
+                b->tracked++;
         }
 }
 

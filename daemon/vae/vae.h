@@ -74,7 +74,11 @@ enum {
 
 /* A model for batches of up to `batch` samples. Weights initialised as DCGAN: conv and convT
  * weights N(0, 0.02), BN weight N(1, 0.02), BN bias and conv biases 0; from `seed`, which
- * also seeds the model's ε / z generator. Without RSD_VAE_TRAINING only the decoder's
+ * also seeds the model's ε / z generator. One deviation: enc_logvar's weight (and bias) start
+ * at 0, so log σ² = 0 for every input. Its fan-in is enc[4]·b² (16384 at 256): N(0, 0.02)
+ * gives |log σ²| up to ~7 before the first step, Adam's first step moves every weight by
+ * ~lr and takes it past 25, and KL (through σ² = e^{log σ²}) to 1e9 — on simulated scenes as
+ * on random data. The PyTorch fixtures carry their own initial weights. Without RSD_VAE_TRAINING only the decoder's
  * inference path is usable (rsd_vae_generate), and only its memory is allocated. */
 int rsd_vae_new(const rsd_vae_config *c, int batch, unsigned flags, uint64_t seed, rsd_vae **ret);
 void rsd_vae_free(rsd_vae *v);  /* NULL-safe */

@@ -221,6 +221,69 @@ static void test_conv(void) {
         CHECK_INT(rsd_conv_shape_conv(&s, 1, 1, 1, 2, 2, 8, 2, 0), -EINVAL);
 }
 
+/* The forward functions' epilogue (scale, shift, leaky ReLU or tanh, as they write), the
+ * transposed convolution's bands of output channels (a column matrix too wide for one: 64
+ * channels × 8² taps × 2500 columns, 3 channels a band, the last one short; and tiles of 4
+ * samples, 8 channels a band) and the convolution's bands of output rows, against the
+ * oracle. */
+static void ep_ref(const rsd_conv_epilogue *ep, int n, int c, size_t hw, float *y) {
+        for (int i = 0; i < n; i++)
+                for (int ch = 0; ch < c; ch++)
+                        for (size_t p = 0; p < hw; p++) {
+                                float *d = &y[((size_t)i * c + ch) * hw + p];
+                                double v = (double)(ep->scale ? ep->scale[ch] : 1) * *d + (ep->shift ? ep->shift[ch] : 0);
+                                *d = (float)(ep->act == RSD_CONV_ACT_LRELU ? (v > 0 ? v : ep->leak * v)
+                                             : ep->act == RSD_CONV_ACT_TANH ? tanh(v) : v);
+                        }
+}
+
+static void ep_test(bool transposed, int n, int cin, int cout, int hw, int k, int stride, int pad, int act) {
+        rsd_conv_shape s;
+        int r = transposed ? rsd_conv_shape_convT(&s, n, cin, cout, hw, hw, k, stride, pad)
+                           : rsd_conv_shape_conv(&s, n, cin, cout, hw, hw, k, stride, pad);
+        CHECK_INT(r, 0);
+        size_t big = (size_t)s.h * s.w, small = (size_t)s.ho * s.wo;
+        size_t nx = (size_t)n * cin * (transposed ? small : big), ny = (size_t)n * cout * (transposed ? big : small);
+        rsd_conv_scratch ws;
+        rsd_conv_scratch_need(&s, &ws.col_cap, &ws.tmp_cap);
+        ws.col = zeros(ws.col_cap);
+        ws.tmp = zeros(ws.tmp_cap);
+        float *x = randv(nx, 1), *w = randv((size_t)cin * cout * k * k, 0.5f), *b = randv(cout, 1);
+        float *sc = randv(cout, 1), *sh = randv(cout, 1), *y = zeros(ny), *yn = zeros(ny);
+        rsd_conv_epilogue ep = { sc, sh, act, 0.2f };
+        if (transposed) {
+                rsd_convT_forward_ep(&s, x, w, b, y, &ws, &ep);
+                rsd_convT_forward_naive(&s, x, w, b, yn);
+        } else {
+                rsd_conv2d_forward_ep(&s, x, w, b, y, &ws, &ep);
+                rsd_conv2d_forward_naive(&s, x, w, b, yn);
+        }
+        ep_ref(&ep, n, cout, transposed ? big : small, yn);
+        char what[128];
+        snprintf(what, sizeof(what), "%s n%d %d→%d %dpx k%d s%d p%d act %d epilogue", transposed ? "convT" : "conv", n,
+                 cin, cout, hw, k, stride, pad, act);
+        check_close(what, y, yn, ny, 1e-5);
+        /* without the epilogue as well (the bands alone) */
+        if (transposed) {
+                rsd_convT_forward(&s, x, w, b, y, &ws);
+                rsd_convT_forward_naive(&s, x, w, b, yn);
+                snprintf(what, sizeof(what), "convT n%d %d→%d %dpx k%d bands", n, cin, cout, hw, k);
+                check_close(what, y, yn, ny, 1e-5);
+        }
+        free(ws.col), free(ws.tmp), free(x), free(w), free(b), free(sc), free(sh), free(y), free(yn);
+}
+
+static void test_epilogue(void) {
+        ep_test(true, 2, 2, 64, 50, 8, 2, 3, RSD_CONV_ACT_LRELU);
+        ep_test(true, 6, 3, 40, 16, 8, 2, 3, RSD_CONV_ACT_TANH);
+        ep_test(true, 3, 3, 5, 16, 4, 2, 1, RSD_CONV_ACT_NONE);         /* one band */
+        ep_test(true, 2, 3, 2, 5, 3, 1, 1, RSD_CONV_ACT_LRELU);         /* stride 1: col2im, then a pass */
+        ep_test(false, 2, 16, 4, 120, 8, 2, 3, RSD_CONV_ACT_LRELU);     /* bands of 8 of 60 rows */
+        ep_test(false, 6, 2, 3, 32, 4, 2, 1, RSD_CONV_ACT_LRELU);       /* tiles: in the scatter */
+        ep_test(false, 1, 2, 3, 32, 4, 2, 1, RSD_CONV_ACT_TANH);        /* one sample: a pass */
+        ep_test(false, 2, 3, 4, 8, 2, 2, 0, RSD_CONV_ACT_NONE);
+}
+
 /* ---- batch norm ---- */
 
 typedef struct bn_case {
@@ -558,6 +621,7 @@ int main(void) {
         rng_state = 12345;
         test_pool_and_counters();
         test_conv();
+        test_epilogue();
         test_bn();
         test_elementwise();
         test_adam();

@@ -403,6 +403,12 @@ static void test_memory_and_names(void) {
         /* DCGAN init: BN weight ≈ N(1, 0.02), conv weights ≈ N(0, 0.02), biases 0; from the seed */
         const rsd_vae_tensor *bw = rsd_vae_tensor_find(t, "up.2.bn.weight"), *cw = rsd_vae_tensor_find(t, "up.0.conv.weight");
         CHECK(fabsf(bw->data[0] - 1) < 0.1f && fabsf(cw->data[0]) < 0.1f && rsd_vae_tensor_find(t, "enc_mu.bias")->data[0] == 0);
+        /* except enc_logvar, which starts at 0 (log σ² = 0) */
+        const rsd_vae_tensor *lw = rsd_vae_tensor_find(t, "enc_logvar.weight");
+        bool lw_zero = lw != NULL;
+        for (size_t i = 0; lw && i < numel(lw); i++)
+                lw_zero &= lw->data[i] == 0;
+        CHECK(lw_zero && rsd_vae_tensor_find(t, "enc_logvar.bias")->data[0] == 0);
         /* the same seed gives the same decoder weights with or without TRAINING */
         CHECK(memcmp(rsd_vae_tensor_find(g, "up.0.conv.weight")->data, cw->data, sizeof(float) * numel(cw)) == 0);
         rsd_vae_free(t);
