@@ -17,6 +17,7 @@
 #include <unistd.h>
 
 #include "common/util.h"
+#include "tests/bench/bench_common.h"
 #include "daemon/consolidate/consolidate.h"
 
 #define GAUSS_TABLE 65536
@@ -192,28 +193,8 @@ static int write_file(const char *dir, const char *name, const void *data, size_
         return 0;
 }
 
-/* How many cores this process actually gets (the machine may be shared): the same spin
- * work on 1 and on 2 threads. */
-static void *spin(void *userdata) {
-        volatile uint64_t x = 1;
-        for (long i = 0; i < 50000000L; i++)
-                x = x * 6364136223846793005ULL + 1;
-        (void)userdata;
-        return NULL;
-}
-
 static double cores_available(void) {
-        pthread_t t[2];
-        double t0 = now_s();
-        spin(NULL);
-        double one = now_s() - t0;
-        t0 = now_s();
-        for (int i = 0; i < 2; i++)
-                if (pthread_create(&t[i], NULL, spin, NULL) != 0)
-                        return 1;
-        for (int i = 0; i < 2; i++)
-                pthread_join(t[i], NULL);
-        return 2 * one / (now_s() - t0);
+        return bench_cores_free(50000000L);
 }
 
 static void print_load(void) {

@@ -25,6 +25,7 @@
 #include <time.h>
 #include <unistd.h>
 
+#include "tests/bench/bench_common.h"
 #include "daemon/nn/nn.h"
 #include "daemon/vae/vae.h"
 
@@ -58,28 +59,8 @@ static const char *coretype(void) {
         return e && *e ? e : "(unset)";
 }
 
-/* How many of 2 cores this process actually gets (the machine may be shared): the same spin
- * work on 1 and on 2 threads, as bench_consolidate. */
-static void *spin(void *userdata) {
-        volatile uint64_t x = 1;
-        for (long i = 0; i < 30000000L; i++)
-                x = x * 6364136223846793005ULL + 1;
-        (void)userdata;
-        return NULL;
-}
-
 static double cores_free(void) {
-        pthread_t t[2];
-        double t0 = now_s();
-        spin(NULL);
-        double one = now_s() - t0;
-        t0 = now_s();
-        for (int i = 0; i < 2; i++)
-                if (pthread_create(&t[i], NULL, spin, NULL) != 0)
-                        return 1;
-        for (int i = 0; i < 2; i++)
-                pthread_join(t[i], NULL);
-        return 2 * one / (now_s() - t0);
+        return bench_cores_free(30000000L);
 }
 
 /* Uniform in [−1, 1): a xorshift, so the data costs nothing to make. */
