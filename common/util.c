@@ -103,13 +103,6 @@ int rsd_mkdir_p(const char *path, unsigned mode) {
         return 0;
 }
 
-uint64_t rsd_hash64(uint64_t x) {
-        x += 0x9e3779b97f4a7c15ull;
-        x = (x ^ (x >> 30)) * 0xbf58476d1ce4e5b9ull;
-        x = (x ^ (x >> 27)) * 0x94d049bb133111ebull;
-        return x ^ (x >> 31);
-}
-
 void rsd_rng_seed(rsd_rng *r, uint64_t seed) {
         uint64_t x = seed;
         for (int i = 0; i < 4; i++) {
@@ -153,4 +146,58 @@ uint64_t rsd_memory_budget(void) {
         if (pages <= 0 || size <= 0)
                 return UINT64_C(4) << 30;
         return (uint64_t)pages * (uint64_t)size / 2;
+}
+
+/* ---- the ziggurat (Marsaglia & Tsang, "The Ziggurat Method for Generating Random
+ * Variables", 2000): 128 layers of equal area under the half-normal density ---- */
+
+#define ZIG_LAYERS 128
+#define ZIG_R 3.442619855899           /* start of the tail */
+#define ZIG_V 9.91256303526217e-3      /* area of each layer */
+
+static uint32_t zig_k[ZIG_LAYERS];     /* accept |hz| < k[i] without evaluating the density */
+static double zig_w[ZIG_LAYERS];       /* x = hz * w[i] */
+static double zig_f[ZIG_LAYERS];       /* density at the layer's right edge */
+
+__attribute__((constructor)) static void zig_tables(void) {
+        const double m = 2147483648.0; /* 2^31: hz is a signed 32-bit magnitude */
+        double dn = ZIG_R, tn = dn;
+        double q = ZIG_V / exp(-0.5 * dn * dn);
+        zig_k[0] = (uint32_t)(dn / q * m);
+        zig_k[1] = 0;
+        zig_w[0] = q / m;
+        zig_w[ZIG_LAYERS - 1] = dn / m;
+        zig_f[0] = 1.0;
+        zig_f[ZIG_LAYERS - 1] = exp(-0.5 * dn * dn);
+        for (int i = ZIG_LAYERS - 2; i >= 1; i--) {
+                dn = sqrt(-2.0 * log(ZIG_V / dn + exp(-0.5 * dn * dn)));
+                zig_k[i + 1] = (uint32_t)(dn / tn * m);
+                tn = dn;
+                zig_f[i] = exp(-0.5 * dn * dn);
+                zig_w[i] = dn / m;
+        }
+}
+
+double rsd_splitmix_gauss(rsd_splitmix *r) {
+        for (;;) {
+                uint64_t u = rsd_splitmix_next(r);
+                int i = (int)(u & (ZIG_LAYERS - 1));
+                int32_t hz = (int32_t)(uint32_t)(u >> 32);
+                uint32_t mag = hz < 0 ? (uint32_t)(-(int64_t)hz) : (uint32_t)hz;
+                double x = hz * zig_w[i];
+                if (mag < zig_k[i])
+                        return x;
+                if (i == 0) {
+                        /* the tail beyond R, by Marsaglia's exponential rejection */
+                        double t, y;
+                        do {
+                                t = -log(1.0 - rsd_splitmix_uniform(r)) / ZIG_R;
+                                y = -log(1.0 - rsd_splitmix_uniform(r));
+                        } while (y + y < t * t);
+                        return hz > 0 ? ZIG_R + t : -ZIG_R - t;
+                }
+                double f = zig_f[i] + rsd_splitmix_uniform(r) * (zig_f[i - 1] - zig_f[i]);
+                if (f < exp(-0.5 * x * x))
+                        return x;
+        }
 }

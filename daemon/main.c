@@ -3,6 +3,7 @@
 #include <getopt.h>
 #include <libusb.h>
 #include <limits.h>
+#include <malloc.h>
 #include <signal.h>
 #include <stdio.h>
 #include <stdlib.h>
@@ -465,6 +466,12 @@ int main(int argc, char **argv) {
                 return k < 0 ? 2 : 0;
         rsd_log_set_max_level(d->opt.verbose ? LOG_DEBUG : LOG_INFO);
         signal(SIGPIPE, SIG_IGN);
+        /* Augmentation batches and decoded frames are 1-60 MB buffers made and freed many
+         * times a second: left to glibc's defaults they are mmap'd and unmapped each time and
+         * every page faults again (a third of an augmentation stream's time at 848x480). Kept
+         * in the heap up to 64 MB apiece, with 256 MB of free heap kept, they are reused. */
+        mallopt(M_MMAP_THRESHOLD, 64 << 20);
+        mallopt(M_TRIM_THRESHOLD, 256 << 20);
 
         d->loop = uv_default_loop();
         d->started_wall = rsd_wall_time();

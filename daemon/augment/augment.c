@@ -15,6 +15,7 @@
 #include "common/util.h"
 #include "daemon/image/image.h"
 #include "daemon/model/dataset.h"
+#include "daemon/nn/nn.h"
 #include "daemon/model/model_rpc.h"
 #include "daemon/model/model_store.h"
 #include "daemon/noise/fit.h"
@@ -31,6 +32,7 @@ typedef enum gen_kind { GEN_PHYSICAL, GEN_VAE, GEN_NAIVE } gen_kind;
 
 typedef struct aug_batch {
         int64_t index;
+        double generate_s;      /* the producer's wall time for this batch */
         float *depth, *clean;
         uint8_t *color, *valid;
         cJSON *samples;
@@ -90,7 +92,7 @@ static void batch_free(aug_batch *b) {
 typedef struct scene_cache {
         bool loaded;
         rsd_noise_scene sc;
-        rsd_pixel_features *pf;
+        rsd_noise_plan *plan;   /* physical and naive: the model's draw parameters on the scene */
 } scene_cache;
 
 static int fail(aug_stream *s, int k, const char *fmt, ...) __attribute__((format(printf, 3, 4)));
@@ -112,8 +114,9 @@ static bool stopping(aug_stream *s) {
         return r;
 }
 
-static int scene_get(aug_stream *s, rsd_store *st, scene_cache *cache, int i, rsd_noise_camera_kind cam,
-                     bool features) {
+/* Loads scene i once; for the noise models also its plan, after which the features go: a
+ * stream draws every frame of the scene from the plan. */
+static int scene_get(aug_stream *s, rsd_store *st, scene_cache *cache, int i, const rsd_noise_model *m) {
         scene_cache *c = &cache[i];
         if (c->loaded)
                 return 0;
@@ -121,22 +124,86 @@ static int scene_get(aug_stream *s, rsd_store *st, scene_cache *cache, int i, rs
         int k = rsd_noise_scene_load(st, s->ids[i], s->gt, &c->sc, err, sizeof(err));
         if (k < 0)
                 return fail(s, k, "%s", err);
-        if (s->kind == GEN_PHYSICAL)
-                c->sc.cam.kind = cam;   /* the model's camera, as model.compare does */
-        if (features) {
+        if (m) {
+                c->sc.cam.kind = rsd_noise_model_camera(m); /* the model's camera, as model.compare does */
                 size_t n = (size_t)c->sc.width * (size_t)c->sc.height;
-                if (!(c->pf = malloc(n * sizeof(*c->pf)))) {
+                rsd_pixel_features *pf = malloc(n * sizeof(*pf));
+                if (!pf) {
                         rsd_noise_scene_free(&c->sc);
                         return fail(s, -ENOMEM, "out of memory");
                 }
-                for (size_t p = 0; p < n; p++) {
-                        rsd_fit_features_from_planes(&c->sc.feat, p, &c->pf[p]);
-                        if (!(c->sc.gt_m[p] > 0))
-                                c->pf[p].z = 1; /* not read: a pixel without GT samples to 0 */
+                for (size_t p = 0; p < n; p++)
+                        rsd_fit_features_from_planes(&c->sc.feat, p, &pf[p]);
+                k = rsd_noise_plan_new(m, &c->sc.cam, c->sc.gt_m, pf, &c->plan);
+                free(pf);
+                if (k < 0) {
+                        rsd_noise_scene_free(&c->sc);
+                        return fail(s, k, "scene %" PRId64 ": cannot prepare the noise model: %s", s->ids[i],
+                                    strerror(-k));
                 }
         }
         c->loaded = true;
         return 0;
+}
+
+/* One sample of a batch: what a pool item needs, and what it reports. */
+typedef struct sample_job {
+        aug_stream *s;
+        aug_batch *bt;
+        scene_cache *cache;
+        rsd_vae_gen *g;
+        int *scene;             /* cache index of sample j */
+        uint64_t *seed;         /* its noise seed */
+        float *tmp;             /* batch × tmp_n scratch */
+        size_t tmp_n;
+        int *err;               /* per sample */
+} sample_job;
+
+/* Sample j of the batch: noisy depth (drawn or decoded), clean depth and colour at the
+ * stream's size, validity. Runs on a pool thread for the noise models. */
+static void sample_make(void *arg, int j) {
+        sample_job *J = arg;
+        aug_stream *s = J->s;
+        scene_cache *c = &J->cache[J->scene[j]];
+        rsd_noise_scene *sc = &c->sc;
+        size_t n = (size_t)sc->width * (size_t)sc->height, out_n = (size_t)s->width * (size_t)s->height;
+        float *tmp = J->tmp + (size_t)j * J->tmp_n;
+        int k;
+        if (J->g) {
+                k = rsd_vae_gen_frames(J->g, sc->gt_m, sc->color, sc->width, sc->height, 1, J->seed[j], tmp);
+        } else {
+                /* the Z16 frame in the scratch's first half, converted in place from the top */
+                uint16_t *z16 = (uint16_t *)tmp;
+                k = rsd_noise_plan_sample(c->plan, J->seed[j], 0, sc->height, z16);
+                for (size_t p = n; k == 0 && p-- > 0;)
+                        tmp[p] = (float)(z16[p] * sc->cam.depth_scale);
+        }
+        float *od = J->bt->depth + (size_t)j * out_n, *oc = J->bt->clean + (size_t)j * out_n;
+        uint8_t *ocol = J->bt->color + (size_t)j * out_n * 3;
+        bool same = sc->width == s->width && sc->height == s->height;
+        if (k == 0 && same) {
+                memcpy(od, tmp, n * sizeof(float));
+                memcpy(oc, sc->gt_m, n * sizeof(float));
+        } else if (k == 0) {
+                /* nearest for depth: an interpolated depth would be a new, wrong one */
+                k = rsd_image_resize_f32(tmp, sc->width, sc->height, od, s->width, s->height, 1);
+                if (k == 0)
+                        k = rsd_image_resize_f32(sc->gt_m, sc->width, sc->height, oc, s->width, s->height, 1);
+        }
+        if (k == 0 && sc->color)
+                k = same ? (memcpy(ocol, sc->color, n * 3), 0)
+                         : rsd_image_resize_u8(sc->color, sc->width, sc->height, 3, ocol, s->width, s->height, 0);
+        else if (k == 0)
+                memset(ocol, 0, out_n * 3);
+        uint8_t *ov = J->bt->valid + (size_t)j * out_n;
+        for (size_t p = 0; k == 0 && p < out_n; p++) {
+                if (!(od[p] > 0) || !isfinite(od[p]))
+                        od[p] = 0;
+                if (!(oc[p] > 0))
+                        oc[p] = 0;
+                ov[p] = od[p] > 0;
+        }
+        J->err[j] = k;
 }
 
 static int produce(aug_stream *s, rsd_store *st) {
@@ -144,14 +211,17 @@ static int produce(aug_stream *s, rsd_store *st) {
         rsd_noise_model *m = NULL;
         rsd_vae_gen *g = NULL;
         scene_cache *cache = calloc((size_t)s->n_ids, sizeof(*cache));
-        float *tmp = NULL;
-        uint16_t *z16 = NULL;
-        size_t tmp_cap = 0;
+        sample_job J = {.s = s, .cache = cache};
         int k = 0;
         char err[256] = "";
 
-        if (!cache)
-                return fail(s, -ENOMEM, "out of memory");
+        J.scene = calloc((size_t)s->batch, sizeof(int));
+        J.seed = calloc((size_t)s->batch, sizeof(uint64_t));
+        J.err = calloc((size_t)s->batch, sizeof(int));
+        if (!cache || !J.scene || !J.seed || !J.err) {
+                k = fail(s, -ENOMEM, "out of memory");
+                goto out;
+        }
         if (s->kind == GEN_NAIVE) {
                 k = rsd_noise_model_new_from_list(RSD_NOISE_D435, NAIVE_EFFECTS, &m);
         } else if ((k = rsd_model_version_load(st, s->model, s->version, &v)) == 0) {
@@ -171,7 +241,7 @@ static int produce(aug_stream *s, rsd_store *st) {
                      err[0] ? err : strerror(-k));
                 goto out;
         }
-        rsd_noise_camera_kind cam = m ? rsd_noise_model_camera(m) : RSD_NOISE_D435;
+        J.g = g;
         size_t out_n = (size_t)s->width * (size_t)s->height;
         for (int64_t b = 0; !stopping(s); b++) {
                 uv_mutex_lock(&s->lock);
@@ -181,6 +251,7 @@ static int produce(aug_stream *s, rsd_store *st) {
                 uv_mutex_unlock(&s->lock);
                 if (stop)
                         break;
+                uint64_t t0 = rsd_now_usec();
                 aug_batch *bt = calloc(1, sizeof(*bt));
                 if (!bt || !(bt->depth = malloc(s->batch * out_n * sizeof(float))) ||
                     !(bt->clean = malloc(s->batch * out_n * sizeof(float))) || !(bt->color = malloc(s->batch * out_n * 3)) ||
@@ -190,79 +261,55 @@ static int produce(aug_stream *s, rsd_store *st) {
                         goto out;
                 }
                 bt->index = b;
+                J.bt = bt;
+                /* which scene and seed each sample gets, and the scenes loaded, on this thread */
+                size_t need = 0;
                 for (int j = 0; j < s->batch; j++) {
-                        if (stopping(s)) {
-                                batch_free(bt);
-                                goto out;
-                        }
                         uint64_t gi = (uint64_t)((b * s->batch + j) * s->world + s->rank);
                         uint64_t h = rsd_hash64(s->seed ^ rsd_hash64(gi + 1));
                         int si = (int)(h % (uint64_t)s->n_ids);
-                        if ((k = scene_get(s, st, cache, si, cam, s->kind != GEN_VAE)) < 0) {
+                        if ((k = scene_get(s, st, cache, si, m)) < 0) {
                                 batch_free(bt);
                                 goto out;
                         }
-                        rsd_noise_scene *sc = &cache[si].sc;
-                        size_t n = (size_t)sc->width * (size_t)sc->height;
-                        if (n > tmp_cap) {
-                                free(tmp);
-                                free(z16);
-                                tmp = malloc(n * sizeof(float));
-                                z16 = malloc(n * sizeof(uint16_t));
-                                tmp_cap = n;
-                                if (!tmp || !z16) {
-                                        batch_free(bt);
-                                        k = fail(s, -ENOMEM, "out of memory");
-                                        goto out;
-                                }
-                        }
-                        uint64_t seed = rsd_hash64(h + 0x51ed);
-                        if (g) {
-                                k = rsd_vae_gen_frames(g, sc->gt_m, sc->color, sc->width, sc->height, 1, seed, tmp);
-                        } else {
-                                k = rsd_noise_model_sample(m, &sc->cam, sc->gt_m, cache[si].pf, seed, z16);
-                                for (size_t p = 0; k == 0 && p < n; p++)
-                                        tmp[p] = (float)(z16[p] * sc->cam.depth_scale);
-                        }
-                        float *od = bt->depth + (size_t)j * out_n, *oc = bt->clean + (size_t)j * out_n;
-                        uint8_t *ocol = bt->color + (size_t)j * out_n * 3;
-                        bool same = sc->width == s->width && sc->height == s->height;
-                        if (k == 0 && same) {
-                                memcpy(od, tmp, n * sizeof(float));
-                                for (size_t p = 0; p < n; p++)
-                                        oc[p] = sc->gt_m[p] > 0 ? sc->gt_m[p] : 0.0f;
-                        } else if (k == 0) {
-                                /* nearest for depth: an interpolated depth would be a new, wrong one */
-                                k = rsd_image_resize_f32(tmp, sc->width, sc->height, od, s->width, s->height, 1);
-                                if (k == 0)
-                                        k = rsd_image_resize_f32(sc->gt_m, sc->width, sc->height, oc, s->width,
-                                                                 s->height, 1);
-                        }
-                        if (k == 0 && sc->color)
-                                k = same ? (memcpy(ocol, sc->color, n * 3), 0)
-                                         : rsd_image_resize_u8(sc->color, sc->width, sc->height, 3, ocol, s->width,
-                                                               s->height, 0);
-                        else if (k == 0)
-                                memset(ocol, 0, out_n * 3);
-                        if (k < 0) {
-                                batch_free(bt);
-                                fail(s, k, "scene %" PRId64 ": generating a frame failed: %s", s->ids[si],
-                                     strerror(-k));
-                                goto out;
-                        }
-                        uint8_t *ov = bt->valid + (size_t)j * out_n;
-                        for (size_t p = 0; p < out_n; p++) {
-                                if (!(od[p] > 0) || !isfinite(od[p]))
-                                        od[p] = 0;
-                                if (!(oc[p] > 0))
-                                        oc[p] = 0;
-                                ov[p] = od[p] > 0;
-                        }
+                        J.scene[j] = si;
+                        J.seed[j] = rsd_hash64(h + 0x51ed);
+                        size_t n = (size_t)cache[si].sc.width * (size_t)cache[si].sc.height;
+                        need = RSD_MAX(need, n);
                         cJSON *e = cJSON_CreateObject();
                         cJSON_AddNumberToObject(e, "index", (double)gi);
                         cJSON_AddNumberToObject(e, "scene", (double)s->ids[si]);
                         cJSON_AddItemToArray(bt->samples, e);
                 }
+                if (need > J.tmp_n) {
+                        free(J.tmp);
+                        J.tmp_n = need;
+                        if (!(J.tmp = malloc((size_t)s->batch * need * sizeof(float)))) {
+                                J.tmp_n = 0;
+                                batch_free(bt);
+                                k = fail(s, -ENOMEM, "out of memory");
+                                goto out;
+                        }
+                }
+                if (stopping(s)) {
+                        batch_free(bt);
+                        break;
+                }
+                /* The noise models draw samples on the pool, in parallel; the VAE generator is
+                 * one network whose GEMMs already use the pool, so its samples go one by one. */
+                if (g)
+                        for (int j = 0; j < s->batch; j++)
+                                sample_make(&J, j);
+                else
+                        rsd_nn_parallel_for(s->batch, sample_make, &J);
+                for (int j = 0; j < s->batch; j++)
+                        if ((k = J.err[j]) < 0) {
+                                fail(s, k, "scene %" PRId64 ": generating a frame failed: %s", s->ids[J.scene[j]],
+                                     strerror(-k));
+                                batch_free(bt);
+                                goto out;
+                        }
+                bt->generate_s = (double)(rsd_now_usec() - t0) / 1e6;
                 uv_mutex_lock(&s->lock);
                 s->ring[(s->head + s->count) % s->lookahead] = bt;
                 s->count++;
@@ -271,14 +318,16 @@ static int produce(aug_stream *s, rsd_store *st) {
         }
         k = 0;
 out:
-        for (int i = 0; i < s->n_ids; i++)
+        for (int i = 0; cache && i < s->n_ids; i++)
                 if (cache[i].loaded) {
                         rsd_noise_scene_free(&cache[i].sc);
-                        free(cache[i].pf);
+                        rsd_noise_plan_free(cache[i].plan);
                 }
         free(cache);
-        free(tmp);
-        free(z16);
+        free(J.tmp);
+        free(J.scene);
+        free(J.seed);
+        free(J.err);
         rsd_noise_model_free(m);
         rsd_vae_gen_free(g);
         rsd_model_version_done(&v);
@@ -324,6 +373,7 @@ static void batch_reply(aug_stream *s, aug_batch *b, rsd_reply *r) {
         r->result = cJSON_CreateObject();
         cJSON_AddNumberToObject(r->result, "stream", (double)s->id);
         cJSON_AddNumberToObject(r->result, "index", (double)b->index);
+        cJSON_AddNumberToObject(r->result, "generate_s", b->generate_s);
         cJSON_AddItemToObject(r->result, "samples", b->samples);
         b->samples = NULL;
         int k = rsd_reply_attach(r, "depth", "<f4", NULL, 3, shape3, b->depth, n * sizeof(float));

@@ -226,7 +226,20 @@ int rsd_noise_model_predict(const rsd_noise_model *m, const rsd_noise_camera *ca
  * (<= 0 or NaN: no ground truth, output 0); feat: one per pixel (its z is replaced by the clean
  * depth). Deterministic for (model, inputs, seed); use a different seed per frame. The
  * per-pixel random stream is keyed by (seed, pixel index), so a pixel's value does not depend
- * on the others. -EINVAL on bad arguments. */
+ * on the others. -EINVAL on bad arguments. The same as rsd_noise_plan_new + _sample + _free. */
 int rsd_noise_model_sample(const rsd_noise_model *m, const rsd_noise_camera *cam,
                            const float *clean, const rsd_pixel_features *feat, uint64_t seed,
                            uint16_t *out);
+
+/* A model's draw parameters on one scene, per pixel (dropout probability, disparity, its
+ * spread and grid, the mixture): all that sampling computes before it draws, and none of it
+ * depends on the seed. A stream of frames of one scene builds the plan once (the effects run
+ * per pixel) and then only draws: 16 bytes per pixel, plus 16 per mixture pixel. */
+typedef struct rsd_noise_plan rsd_noise_plan;
+int rsd_noise_plan_new(const rsd_noise_model *m, const rsd_noise_camera *cam, const float *clean,
+                       const rsd_pixel_features *feat, rsd_noise_plan **ret);
+/* Draws rows [row0, row1) of the frame for seed into out, a whole frame's buffer; several
+ * threads may draw disjoint rows of one plan. The frame is rsd_noise_model_sample's. */
+int rsd_noise_plan_sample(const rsd_noise_plan *p, uint64_t seed, int row0, int row1, uint16_t *out);
+size_t rsd_noise_plan_bytes(const rsd_noise_plan *p);
+void rsd_noise_plan_free(rsd_noise_plan *p);

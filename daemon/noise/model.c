@@ -331,47 +331,151 @@ int rsd_noise_model_predict(const rsd_noise_model *m, const rsd_noise_camera *ca
         return 0;
 }
 
-/* Draws one return from the prediction; 0 is a dropout. */
-static uint16_t draw(const rsd_pixel_pred *p, double fB, double d, double scale, rsd_rng *rng) {
-        if (rsd_rng_uniform(rng) < p->p)
-                return 0;
-        double base = d;
-        if (p->w_alt > 0 || p->w_fly > 0) {
-                double x = rsd_rng_uniform(rng);
-                if (x < p->w_alt)
-                        base = p->d_alt;
-                else if (x < p->w_alt + p->w_fly)
-                        base = d + (p->d_alt - d) * rsd_rng_uniform(rng);
+/* One pixel's draw parameters, in float: the draw itself runs in double. */
+typedef struct plan_px {
+        float p;        /* dropout probability; >= 1: always 0, nothing drawn */
+        float d;        /* disparity of the main surface with the bias, px */
+        float sd;       /* Gaussian disparity std, px */
+        float grid;     /* disparity grid, px; 0 = continuous */
+} plan_px;
+
+typedef struct plan_mix {
+        uint32_t index; /* pixel */
+        float w_alt, w_fly;
+        float d_alt;    /* the other surface's disparity with the bias, px */
+} plan_mix;
+
+struct rsd_noise_plan {
+        int width, height;
+        double fB, scale;
+        plan_px *px;
+        plan_mix *mix;  /* sorted by pixel */
+        size_t n_mix;
+        uint32_t *row_mix; /* first mixture entry of each row, height + 1 of them */
+};
+
+void rsd_noise_plan_free(rsd_noise_plan *p) {
+        if (!p)
+                return;
+        free(p->px);
+        free(p->mix);
+        free(p->row_mix);
+        free(p);
+}
+
+size_t rsd_noise_plan_bytes(const rsd_noise_plan *p) {
+        size_t n = (size_t)p->width * (size_t)p->height;
+        return sizeof(*p) + n * sizeof(plan_px) + p->n_mix * sizeof(plan_mix) +
+               ((size_t)p->height + 1) * sizeof(uint32_t);
+}
+
+int rsd_noise_plan_new(const rsd_noise_model *m, const rsd_noise_camera *cam, const float *clean,
+                       const rsd_pixel_features *feat, rsd_noise_plan **ret) {
+        if (!m || !camera_ok(cam) || !clean || !feat || !ret || cam->width <= 0 || cam->height <= 0)
+                return -EINVAL;
+        size_t n = (size_t)cam->width * (size_t)cam->height;
+        if (n > UINT32_MAX)
+                return -EINVAL;
+        rsd_noise_plan *p = calloc(1, sizeof(*p));
+        if (!p)
+                return -ENOMEM;
+        p->width = cam->width;
+        p->height = cam->height;
+        p->fB = cam->fx * cam->baseline_m;
+        p->scale = cam->depth_scale;
+        size_t cap = 0;
+        p->px = malloc(n * sizeof(*p->px));
+        p->row_mix = malloc(((size_t)cam->height + 1) * sizeof(*p->row_mix));
+        if (!p->px || !p->row_mix)
+                goto oom;
+        for (size_t i = 0; i < n; i++) {
+                if (i % (size_t)cam->width == 0)
+                        p->row_mix[i / (size_t)cam->width] = (uint32_t)p->n_mix;
+                plan_px *q = &p->px[i];
+                rsd_pixel_pred pr;
+                double z = clean[i];
+                if (!predict_z(m, cam, &feat[i], z, -1, &pr) || !(pr.p < 1)) {
+                        *q = (plan_px){.p = 1};
+                        continue;
+                }
+                double d = p->fB / z;
+                *q = (plan_px){.p = (float)pr.p, .d = (float)(d + pr.bias_d),
+                               .sd = pr.var_d > 0 ? (float)sqrt(pr.var_d) : 0, .grid = (float)pr.disp_grid};
+                if (pr.w_alt > 0 || pr.w_fly > 0) {
+                        if (p->n_mix == cap) {
+                                size_t c2 = cap ? 2 * cap : 1024;
+                                plan_mix *mx = realloc(p->mix, c2 * sizeof(*mx));
+                                if (!mx)
+                                        goto oom;
+                                p->mix = mx;
+                                cap = c2;
+                        }
+                        p->mix[p->n_mix++] = (plan_mix){.index = (uint32_t)i, .w_alt = (float)pr.w_alt,
+                                                        .w_fly = (float)pr.w_fly,
+                                                        .d_alt = (float)(pr.d_alt + pr.bias_d)};
+                }
         }
-        double D = base + p->bias_d;
-        if (p->var_d > 0)
-                D += sqrt(p->var_d) * rsd_rng_gauss(rng);
-        if (p->disp_grid > 0)
-                D = round(D / p->disp_grid) * p->disp_grid;
+        p->row_mix[cam->height] = (uint32_t)p->n_mix;
+        *ret = p;
+        return 0;
+oom:
+        rsd_noise_plan_free(p);
+        return -ENOMEM;
+}
+
+/* One return of one pixel; 0 is a dropout. The draws: dropout, then the mixture component
+ * (and where in between, for a flying pixel), then the Gaussian. */
+static inline uint16_t plan_draw(const rsd_noise_plan *p, const plan_px *q, const plan_mix *mx,
+                                 rsd_splitmix *rng) {
+        if (rsd_splitmix_uniform(rng) < q->p)
+                return 0;
+        double D = q->d;
+        if (mx) {
+                double x = rsd_splitmix_uniform(rng);
+                if (x < mx->w_alt)
+                        D = mx->d_alt;
+                else if (x < (double)mx->w_alt + mx->w_fly)
+                        D = q->d + ((double)mx->d_alt - q->d) * rsd_splitmix_uniform(rng);
+        }
+        if (q->sd > 0)
+                D += q->sd * rsd_splitmix_gauss(rng);
+        if (q->grid > 0)
+                D = rint(D / q->grid) * q->grid;
         if (!(D > 0))
                 return 0;
-        double q = round(fB / D / scale);
-        return q >= 1 && q <= 65535 ? (uint16_t)q : 0;
+        double v = rint(p->fB / D / p->scale);
+        return v >= 1 && v <= 65535 ? (uint16_t)v : 0;
 }
+
+int rsd_noise_plan_sample(const rsd_noise_plan *p, uint64_t seed, int row0, int row1, uint16_t *out) {
+        if (!p || !out || row0 < 0 || row1 > p->height || row0 > row1)
+                return -EINVAL;
+        uint64_t key = rsd_hash64(seed ^ 0x6e6f697365ULL); /* "noise" */
+        const plan_mix *mx = p->mix + p->row_mix[row0], *mx_end = p->mix + p->row_mix[row1];
+        size_t end = (size_t)row1 * (size_t)p->width;
+        for (size_t i = (size_t)row0 * (size_t)p->width; i < end; i++) {
+                const plan_px *q = &p->px[i];
+                if (q->p >= 1) {
+                        out[i] = 0;
+                        continue;
+                }
+                rsd_splitmix rng = {rsd_hash64(key + i)};
+                const plan_mix *m = mx < mx_end && mx->index == i ? mx++ : NULL;
+                out[i] = plan_draw(p, q, m, &rng);
+        }
+        return 0;
+}
+
 
 int rsd_noise_model_sample(const rsd_noise_model *m, const rsd_noise_camera *cam,
                            const float *clean, const rsd_pixel_features *feat, uint64_t seed,
                            uint16_t *out) {
-        if (!m || !camera_ok(cam) || !clean || !feat || !out || cam->width <= 0 || cam->height <= 0)
+        if (!out)
                 return -EINVAL;
-        size_t n = (size_t)cam->width * (size_t)cam->height;
-        double fB = cam->fx * cam->baseline_m;
-        uint64_t key = rsd_hash64(seed ^ 0x6e6f697365ULL); /* "noise" */
-        for (size_t i = 0; i < n; i++) {
-                double z = clean[i];
-                rsd_pixel_pred p;
-                if (!predict_z(m, cam, &feat[i], z, -1, &p)) {
-                        out[i] = 0;
-                        continue;
-                }
-                rsd_rng rng;
-                rsd_rng_seed(&rng, rsd_hash64(key + (uint64_t)i));
-                out[i] = draw(&p, fB, fB / z, cam->depth_scale, &rng);
-        }
-        return 0;
+        rsd_noise_plan *p = NULL;
+        int r = rsd_noise_plan_new(m, cam, clean, feat, &p);
+        if (r == 0)
+                r = rsd_noise_plan_sample(p, seed, 0, p->height, out);
+        rsd_noise_plan_free(p);
+        return r;
 }

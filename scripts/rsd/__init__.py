@@ -339,6 +339,7 @@ def augment_batches(client_or_path, generator, scenes=None, label=None, batch=8,
         color    uint8   [batch, height, width, 3]  RGB, the scene's colour median
         valid    uint8   [batch, height, width]     1 where depth is valid (depth > 0)
         index    int                                 the batch number, from 0
+        generate_s float                             the daemon's time to generate it, s
         samples  [{"index": g, "scene": id}]         per sample: its global index and scene
         stream   int                                 the daemon's stream id
 
@@ -411,7 +412,8 @@ def _augment_batches(client_or_path, params, max_batches):
                 raise ProtocolError("augment.next of stream %r came without %s (got %s)"
                                     % (stream, ", ".join(missing), ", ".join(arrays) or "nothing"))
             out = {n: arrays[n] for n in AUGMENT_ARRAYS}
-            out.update(index=result["index"], samples=result["samples"], stream=stream)
+            out.update(index=result["index"], samples=result["samples"], stream=stream,
+                       generate_s=result.get("generate_s"))
             yield out
     finally:
         if own:

@@ -7,6 +7,7 @@
 #include <stdlib.h>
 #include <string.h>
 
+#include "common/util.h"
 #include "daemon/noise/effects.h"
 #include "tests/unit/check.h"
 
@@ -259,6 +260,18 @@ static void test_determinism(void) {
         CHECK_INT(rsd_noise_model_sample(m, &cam, clean, feat, 42, b), 0);
         CHECK(b[0] == 0 && b[1] == 0);
         CHECK_INT(rsd_noise_model_sample(m, NULL, clean, feat, 42, b), -EINVAL);
+
+        /* a plan drawn in row bands, in any order, is the frame rsd_noise_model_sample draws */
+        rsd_noise_plan *plan = NULL;
+        CHECK_INT(rsd_noise_model_sample(m, &cam, clean, feat, 42, a), 0);
+        CHECK_INT(rsd_noise_plan_new(m, &cam, clean, feat, &plan), 0);
+        memset(b, 0xff, W * H * sizeof(*b));
+        CHECK_INT(rsd_noise_plan_sample(plan, 42, H / 3, H, b), 0);
+        CHECK_INT(rsd_noise_plan_sample(plan, 42, 0, H / 3, b), 0);
+        CHECK(memcmp(a, b, W * H * sizeof(*a)) == 0);
+        CHECK_INT(rsd_noise_plan_sample(plan, 42, 0, H + 1, b), -EINVAL);
+        CHECK(rsd_noise_plan_bytes(plan) >= (size_t)W * H * 16);
+        rsd_noise_plan_free(plan);
         free(feat);
         free(clean);
         free(a);
@@ -398,7 +411,32 @@ static void test_intel_anchor(void) {
         rsd_noise_model_free(m);
 }
 
+/* The ziggurat against N(0, 1): moments and the tail beyond its first layer. */
+static void test_gauss(void) {
+        rsd_splitmix r = {7};
+        const int n = 2000000;
+        double s1 = 0, s2 = 0, s4 = 0;
+        int over2 = 0, tail = 0;
+        for (int i = 0; i < n; i++) {
+                double x = rsd_splitmix_gauss(&r);
+                s1 += x;
+                s2 += x * x;
+                s4 += x * x * x * x;
+                over2 += fabs(x) > 2;
+                tail += fabs(x) > 3.442619855899;
+        }
+        double mean = s1 / n, var = s2 / n - mean * mean, kurt = s4 / n;
+        printf("gauss: %d draws, mean %.5f var %.5f kurtosis %.4f P(|x|>2) %.5f P(|x|>R) %.6f\n", n, mean,
+               var, kurt, (double)over2 / n, (double)tail / n);
+        CHECK(fabs(mean) < 5 * sqrt(1.0 / n));
+        CHECK(fabs(var - 1) < 5 * sqrt(2.0 / n));
+        CHECK(fabs(kurt - 3) < 5 * sqrt(96.0 / n));
+        CHECK(fabs((double)over2 / n - 0.0455003) < 5 * sqrt(0.0455 / n));
+        CHECK(fabs((double)tail / n - 0.000576) < 5 * sqrt(0.000576 / n));
+}
+
 int main(void) {
+        test_gauss();
         test_intel_anchor();
         test_lookup_and_bounds();
         test_cameras();
