@@ -1,6 +1,6 @@
 # rsdctl, the command-line client.
 rsdctl = executable('rsdctl',
-  'rsdctl.c', 'scene.c', 'job.c', 'model.c', 'report.c', 'rpc.c', 'table.c', 'progress.c',
+  'rsdctl.c', 'augment.c', 'scene.c', 'job.c', 'model.c', 'report.c', 'rpc.c', 'table.c', 'progress.c',
   dependencies : [rsd_common_dep, m_dep],
   install : true)
 

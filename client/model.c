@@ -38,7 +38,7 @@ static cJSON *name_params(const char *arg) {
 }
 
 /* "1,2,3" into a JSON array of ids; NULL (and a usage error printed) when malformed. */
-static cJSON *parse_id_list(const char *verb, const char *opt, const char *s, int *ret) {
+cJSON *parse_id_list(const char *verb, const char *opt, const char *s, int *ret) {
         cJSON *a = cJSON_CreateArray();
         char *buf = strdup(s), *save = NULL;
         if (!a || !buf) {

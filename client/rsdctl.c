@@ -50,6 +50,8 @@ const char *arg_scenes = NULL, *arg_val_scenes = NULL;
 int64_t arg_samples = -1, arg_max_pixels = -1;
 int64_t arg_size = -1, arg_epochs = -1, arg_patience = -1, arg_batch = -1, arg_seed = -1;
 const char *arg_kind = NULL, *arg_name = NULL, *arg_config = NULL;
+const char *arg_generator = NULL, *arg_out = NULL, *arg_files_format = NULL;
+int64_t arg_per_scene = -1;
 
 static const char *arg_socket = NULL;
 static bool arg_help = false, arg_version = false, arg_list_commands = false, arg_list_options = false;
@@ -339,6 +341,10 @@ enum {
         ARG_BATCH,
         ARG_SEED,
         ARG_CONFIG,
+        ARG_GENERATOR,
+        ARG_PER_SCENE,
+        ARG_OUT,
+        ARG_FILES_FORMAT,
 };
 
 typedef struct option_def {
@@ -489,6 +495,24 @@ static const option_def model_diagnose_options[] = {
           "Try only these effects (default: every\nphysical effect of the library the model lacks)" },
         { "max-pixels", 0, required_argument, ARG_MAX_PIXELS, "N", "Pixels per scene (default 40000)" },
         MODEL_JOB_OPTIONS,
+};
+
+static const option_def augment_run_options[] = {
+        { "generator", 0, required_argument, ARG_GENERATOR, "NAME",
+          "The generator: a model (NAME or NAME@VERSION,\nphysical or vae) or naive (random dropout and\n"
+          "Gaussian noise at D435 defaults); required" },
+        { "scenes", 0, required_argument, ARG_SCENES, "ID,...", "Source scenes (default: every processed scene)" },
+        { "label", 0, required_argument, ARG_LABEL, "LABEL", "Use the processed scenes with this label" },
+        { "per-scene", 0, required_argument, ARG_PER_SCENE, "N", "Synthetic frames per scene, 1..1000000 (required)" },
+        { "out", 0, required_argument, ARG_OUT, "DIR", "Write them under DIR (required)" },
+        { "format", 0, required_argument, ARG_FILES_FORMAT, "png|npy",
+          "Noisy depth as 16-bit PNG in the scene's depth\nunit (default) or as float32 metres in .npy" },
+        { "seed", 0, required_argument, ARG_SEED, "N", "Seed (default 1): the same seed gives the same\nfiles" },
+        { "width", 0, required_argument, ARG_WIDTH, "W", "Output width (with --height; default the\nscenes' own)" },
+        { "height", 0, required_argument, ARG_HEIGHT, "H", "Output height" },
+        { "gt", 0, required_argument, ARG_GT, "proxy|truth",
+          "Add the noise to the proxy ground truth (the\ndefault) or the simulator's clean depth" },
+        { "batch", 0, required_argument, ARG_BATCH, "N", "Frames per transfer, 1..64 (default 8)" },
 };
 
 static int verb_status(int argc, char **argv);
@@ -802,6 +826,23 @@ static const verb verbs[] = {
                         "safetensors file with the network's settings in its metadata. It loads in PyTorch\n"
                         "into the module of scripts/torch/rsd_vae.py (load_state_dict, strict), and in C\n"
                         "with rsd_vae_load (daemon/vae/vae.h). Format: daemon/vae/FORMAT.md.\n",
+        },
+        {
+                .name = "augment run", .run = verb_augment_run, .min_args = 0, .max_args = 0, .args = "",
+                .summary = "Write synthetic noisy frames of processed scenes (offline augmentation)",
+                .description =
+                        "Generates --per-scene noisy depth frames of each source scene with a generator and\n"
+                        "writes them under DIR in the export layout, one directory per scene:\n"
+                        "scene_ID/depth/NNNNNN.png (or .npy), scene_ID/color/NNNNNN.png (the scene's colour\n"
+                        "median), scene_ID/proxy_gt.png and .npy (the clean depth the noise was added to)\n"
+                        "and scene_ID/camera.json, so each directory imports with 'scene import'.\n"
+                        "DIR/manifest.json records the generator and its version, the seed, the settings and,\n"
+                        "once complete, the source scene and frame of every file. Frame N of a scene is a\n"
+                        "function of (generator version, seed, scene, N) alone: the same command writes the\n"
+                        "same files, and after an interruption (Ctrl-C, a lost daemon) it continues where\n"
+                        "the manifest says the run stopped. The daemon generates (on its workers, behind\n"
+                        "recordings); rsdctl writes the files, which are yours.\n",
+                OPTIONS(augment_run_options),
         },
         {
                 .name = "train start", .run = verb_train_start, .min_args = 0, .max_args = 0, .args = "",
@@ -1319,6 +1360,21 @@ static int handle_option(int c, const char *vn) {
 
         case ARG_CANDIDATES:
                 arg_candidates = optarg;
+                return 0;
+        case ARG_GENERATOR:
+                arg_generator = optarg;
+                return 0;
+        case ARG_PER_SCENE:
+                if (parse_int(optarg, 1, 1000000, &arg_per_scene) < 0)
+                        return usage_error(vn, "invalid --per-scene '%s' (expected 1..1000000)", optarg);
+                return 0;
+        case ARG_OUT:
+                arg_out = optarg;
+                return 0;
+        case ARG_FILES_FORMAT:
+                if (strcmp(optarg, "png") && strcmp(optarg, "npy"))
+                        return usage_error(vn, "invalid --format '%s' (expected png or npy)", optarg);
+                arg_files_format = optarg;
                 return 0;
         case ARG_SCENES:
                 arg_scenes = optarg;

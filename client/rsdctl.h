@@ -54,6 +54,8 @@ extern const char *arg_scenes, *arg_val_scenes;             /* model: "ID,ID,...
 extern int64_t arg_size, arg_epochs, arg_patience, arg_batch, arg_seed;  /* train; -1: not given */
 extern const char *arg_kind, *arg_name, *arg_config;
 extern int64_t arg_samples, arg_max_pixels;    /* model; -1: not given */
+extern const char *arg_generator, *arg_out, *arg_files_format; /* augment run */
+extern int64_t arg_per_scene;                  /* augment run; -1: not given */
 
 /* Connects to the daemon, or prints why not (naming the socket, suggesting how to start
  * rsdd) and returns the exit status: EXIT_CONNECT, or EXIT_USAGE for "status". */
@@ -97,6 +99,21 @@ int verb_scene_render(int argc, char **argv);
 int verb_scene_delete(int argc, char **argv);
 int verb_scene_cancel(int argc, char **argv);
 int verb_scene_export(int argc, char **argv);
+
+/* The export layout's files (scene.c; scene export and augment run write them). */
+/* An attachment name is a relative path of [a-z0-9_.] components, none "." or "..". */
+bool export_name_valid(const char *s);
+/* DIR/name atomically, making name's directories; prints why not on stderr. */
+int export_write_file(const char *dir, const char *name, const void *data, size_t len);
+/* The .npy file of an attachment named *.npy: as it is when it is one (*ret NULL), else a raw
+ * array with a .npy 1.0 header in front (*ret malloc'd). -EBADMSG when neither. */
+int export_npy_file(const cJSON *meta, const rsd_attachment *a, char **ret, size_t *ret_len);
+
+/* "1,2,3" as a JSON array of scene ids; NULL after a usage error (*ret its exit status). */
+cJSON *parse_id_list(const char *verb, const char *opt, const char *s, int *ret);
+
+/* Verbs of augment.c */
+int verb_augment_run(int argc, char **argv);
 
 /* Verbs of model.c */
 int verb_model_effects(int argc, char **argv);

@@ -1065,7 +1065,7 @@ finish:
 
 /* An attachment name is a relative path of [a-z0-9_.] components: no "..", no ".", no
  * empty component, nothing absolute. */
-static bool valid_name(const char *s) {
+bool export_name_valid(const char *s) {
         size_t n = strlen(s);
         if (n == 0 || n > 255 || s[0] == '/' || s[n - 1] == '/')
                 return false;
@@ -1084,7 +1084,7 @@ static bool valid_name(const char *s) {
         return true;
 }
 
-static int write_file(const char *dir, const char *name, const void *data, size_t len) {
+int export_write_file(const char *dir, const char *name, const void *data, size_t len) {
         char *path = NULL;
         if (asprintf(&path, "%s/%s", dir, name) < 0)
                 return -ENOMEM;
@@ -1118,7 +1118,7 @@ static bool has_prefix(const char *s, const char *prefix) {
  * raw array (its dtype and shape in the attachment) gets a .npy 1.0 header in front. Sets
  * *ret (malloc'd, or NULL when the attachment is written as it is). Returns 0, -EBADMSG
  * when it is neither, or -ENOMEM. */
-static int npy_file(const cJSON *meta, const rsd_attachment *a, char **ret, size_t *ret_len) {
+int export_npy_file(const cJSON *meta, const rsd_attachment *a, char **ret, size_t *ret_len) {
         static const char magic[6] = "\x93NUMPY";
         *ret = NULL;
         if (a->nbytes >= sizeof(magic) && memcmp(a->data, magic, sizeof(magic)) == 0)
@@ -1250,7 +1250,7 @@ int verb_scene_export(_unused_ int argc, char **argv) {
                         if (!s)
                                 goto oom;
                         size_t len = strlen(s);
-                        int k = write_file(dir, "camera.json", s, len);
+                        int k = export_write_file(dir, "camera.json", s, len);
                         free(s);
                         if (k < 0) {
                                 r = EXIT_DAEMON;
@@ -1266,7 +1266,7 @@ int verb_scene_export(_unused_ int argc, char **argv) {
                         if (got_signal)
                                 break;
                         const char *name = json_str(a, "name");
-                        if (!name || !valid_name(name)) {
+                        if (!name || !export_name_valid(name)) {
                                 progress_clear(&p);
                                 char *e = str_escape(name ? name : "(none)");
                                 fprintf(stderr, "rsdctl: protocol error: refusing attachment name \"%s\"\n", e ? e : "");
@@ -1278,7 +1278,7 @@ int verb_scene_export(_unused_ int argc, char **argv) {
                         size_t len = m->atts[i].nbytes;
                         char *npy = NULL;
                         if (has_suffix(name, ".npy")) {
-                                int k = npy_file(a, &m->atts[i], &npy, &len);
+                                int k = export_npy_file(a, &m->atts[i], &npy, &len);
                                 if (k == -ENOMEM)
                                         goto oom;
                                 if (k < 0) {
@@ -1293,7 +1293,7 @@ int verb_scene_export(_unused_ int argc, char **argv) {
                                 if (npy)
                                         data = npy;
                         }
-                        int k = write_file(dir, name, data, len);
+                        int k = export_write_file(dir, name, data, len);
                         free(npy);
                         if (k < 0) {
                                 progress_clear(&p);

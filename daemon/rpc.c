@@ -1007,7 +1007,7 @@ static const rsd_method methods[] = {
         {"model.result",     rsd_rpc_model_result,  {"name", "kind", "version", "maps"}},
         {"model.weights",    rsd_rpc_model_weights, {"name", "version", "offset", "max_bytes"}},
         {"augment.open",     rsd_rpc_augment_open,  {"generator", "scenes", "label", "gt", "batch", "width", "height",
-                                                     "seed", "rank", "world", "lookahead"}},
+                                                     "seed", "rank", "world", "lookahead", "per_scene", "start", "files"}},
         {"augment.next",     rsd_rpc_augment_next,  {"stream"}},
         {"augment.close",    rsd_rpc_augment_close, {"stream"}},
         {"train.start",      rsd_rpc_train_start,   {"kind", "name", "scenes", "label", "val_scenes", "size", "epochs",

@@ -29,10 +29,28 @@
 #define NAIVE_EFFECTS "random_dropout,gaussian_noise"
 
 typedef enum gen_kind { GEN_PHYSICAL, GEN_VAE, GEN_NAIVE } gen_kind;
+/* What a batch carries: the four arrays (online), or files of the export layout (offline:
+ * rsdctl augment run writes them). */
+typedef enum out_kind { OUT_ARRAYS, OUT_PNG, OUT_NPY } out_kind;
+
+/* One file of an offline batch; the client writes it under its name (a raw float array
+ * named *.npy gets its .npy header there, as scene.export's). */
+typedef struct aug_file {
+        char name[64];
+        uint8_t *data;
+        size_t len;
+        int ndim;               /* 0: bytes (PNG, JSON); 2: <f4 [height, width] */
+        int64_t shape[2];
+} aug_file;
+#define FILES_PER_SAMPLE 5      /* depth, color, and with a scene's first sample proxy_gt.png/.npy, camera.json */
 
 typedef struct aug_batch {
         int64_t index;
         double generate_s;      /* the producer's wall time for this batch */
+        int n;                  /* samples (a finite stream's last batch can be short) */
+        bool end;               /* a finite stream's end: no samples */
+        aug_file *files;        /* OUT_PNG/OUT_NPY */
+        int n_files;
         float *depth, *clean;
         uint8_t *color, *valid;
         cJSON *samples;
@@ -52,6 +70,10 @@ typedef struct aug_stream {
         int batch, width, height, lookahead, rank, world;
         uint64_t seed;
         char *db_path;
+        /* offline (finite) streams: sample g is frame g % per_scene of scene ids[g / per_scene] */
+        int64_t per_scene, start, total;
+        out_kind out;
+        bool ended;                     /* loop side: the end was delivered */
         /* the producer */
         uv_thread_t thread;
         bool started;
@@ -83,6 +105,9 @@ static void batch_free(aug_batch *b) {
         free(b->clean);
         free(b->color);
         free(b->valid);
+        for (int i = 0; i < b->n_files; i++)
+                free(b->files[i].data);
+        free(b->files);
         cJSON_Delete(b->samples);
         free(b);
 }
@@ -93,6 +118,11 @@ typedef struct scene_cache {
         bool loaded;
         rsd_noise_scene sc;
         rsd_noise_plan *plan;   /* physical and naive: the model's draw parameters on the scene */
+        /* offline: at the stream's size, made once */
+        uint8_t *color_png;
+        size_t color_png_len;
+        float *clean;           /* NULL when the scene is at the stream's size (gt_m is) */
+        uint8_t *color;
 } scene_cache;
 
 static int fail(aug_stream *s, int k, const char *fmt, ...) __attribute__((format(printf, 3, 4)));
@@ -154,10 +184,140 @@ typedef struct sample_job {
         rsd_vae_gen *g;
         int *scene;             /* cache index of sample j */
         uint64_t *seed;         /* its noise seed */
+        int64_t *frame;         /* offline: its frame number within its scene */
         float *tmp;             /* batch × tmp_n scratch */
         size_t tmp_n;
         int *err;               /* per sample */
 } sample_job;
+
+static aug_file *file_slot(aug_batch *bt, int j, int f) {
+        return &bt->files[j * FILES_PER_SAMPLE + f];
+}
+
+/* The frame's files: depth/N.png (Z16 in the scene's depth unit) or depth/N.npy (float32
+ * metres), and color/N.png (the scene's colour median, one per frame as in an export). */
+static int sample_files(aug_stream *s, aug_batch *bt, int j, scene_cache *c, int64_t scene, int64_t frame) {
+        size_t out_n = (size_t)s->width * (size_t)s->height;
+        const float *od = bt->depth + (size_t)j * out_n;
+        aug_file *f = file_slot(bt, j, 0);
+        int k;
+        if (s->out == OUT_PNG) {
+                uint16_t *z = malloc(out_n * sizeof(*z));
+                if (!z)
+                        return -ENOMEM;
+                double inv = 1.0 / c->sc.cam.depth_scale;
+                for (size_t p = 0; p < out_n; p++) {
+                        double q = rint(od[p] * inv);
+                        z[p] = q >= 0 && q <= 65535 ? (uint16_t)q : 0;
+                }
+                k = rsd_png_encode_gray16(z, s->width, s->height, 1, &f->data, &f->len);
+                free(z);
+                if (k < 0)
+                        return k;
+                snprintf(f->name, sizeof(f->name), "scene_%06" PRId64 "/depth/%06" PRId64 ".png", scene, frame);
+        } else {
+                if (!(f->data = malloc(out_n * sizeof(float))))
+                        return -ENOMEM;
+                memcpy(f->data, od, out_n * sizeof(float));
+                f->len = out_n * sizeof(float);
+                f->ndim = 2;
+                f->shape[0] = s->height;
+                f->shape[1] = s->width;
+                snprintf(f->name, sizeof(f->name), "scene_%06" PRId64 "/depth/%06" PRId64 ".npy", scene, frame);
+        }
+        f = file_slot(bt, j, 1);
+        if (!(f->data = malloc(c->color_png_len)))
+                return -ENOMEM;
+        memcpy(f->data, c->color_png, c->color_png_len);
+        f->len = c->color_png_len;
+        snprintf(f->name, sizeof(f->name), "scene_%06" PRId64 "/color/%06" PRId64 ".png", scene, frame);
+        return 0;
+}
+
+/* Offline, once per scene and stream: its colour and clean depth at the stream's size and
+ * the colour PNG every frame repeats. On the producer thread, before the batch's samples. */
+static int scene_offline_prepare(aug_stream *s, scene_cache *c) {
+        if (c->color_png)
+                return 0;
+        rsd_noise_scene *sc = &c->sc;
+        size_t out_n = (size_t)s->width * (size_t)s->height;
+        bool same = sc->width == s->width && sc->height == s->height;
+        int k = 0;
+        if (!same) {
+                if (!(c->clean = malloc(out_n * sizeof(float))) || !(c->color = calloc(out_n, 3)))
+                        return -ENOMEM;
+                k = rsd_image_resize_f32(sc->gt_m, sc->width, sc->height, c->clean, s->width, s->height, 1);
+                if (k == 0 && sc->color)
+                        k = rsd_image_resize_u8(sc->color, sc->width, sc->height, 3, c->color, s->width, s->height, 0);
+        } else if (!sc->color && !(c->color = calloc(out_n, 3))) {
+                return -ENOMEM;
+        }
+        if (k == 0)
+                k = rsd_png_encode_rgb8(c->color ? c->color : sc->color, s->width, s->height, 1, &c->color_png,
+                                        &c->color_png_len);
+        return k;
+}
+
+/* A scene's own files, with the first of its frames a stream writes: proxy_gt.png (Z16) and
+ * proxy_gt.npy (float32 metres) of the clean depth the frames came from, and camera.json
+ * (the scene's calibration scaled to the stream's size), so the directory imports as an
+ * export (rsdctl scene import). */
+static int scene_files(aug_stream *s, aug_batch *bt, int j, scene_cache *c, int64_t scene) {
+        rsd_noise_scene *sc = &c->sc;
+        size_t out_n = (size_t)s->width * (size_t)s->height;
+        const float *clean = c->clean ? c->clean : sc->gt_m;
+        uint16_t *z = malloc(out_n * sizeof(*z));
+        float *npy = malloc(out_n * sizeof(float));
+        if (!z || !npy) {
+                free(z);
+                free(npy);
+                return -ENOMEM;
+        }
+        for (size_t p = 0; p < out_n; p++) {
+                float v = clean[p] > 0 && isfinite(clean[p]) ? clean[p] : 0;
+                double q = rint(v / sc->cam.depth_scale);
+                npy[p] = v;
+                z[p] = q >= 0 && q <= 65535 ? (uint16_t)q : 0;
+        }
+        aug_file *f = file_slot(bt, j, 2);
+        int k = rsd_png_encode_gray16(z, s->width, s->height, 1, &f->data, &f->len);
+        free(z);
+        snprintf(f->name, sizeof(f->name), "scene_%06" PRId64 "/proxy_gt.png", scene);
+        f = file_slot(bt, j, 3);
+        f->data = (uint8_t *)npy;
+        f->len = out_n * sizeof(float);
+        f->ndim = 2;
+        f->shape[0] = s->height;
+        f->shape[1] = s->width;
+        snprintf(f->name, sizeof(f->name), "scene_%06" PRId64 "/proxy_gt.npy", scene);
+        if (k < 0)
+                return k;
+        double sx = (double)s->width / sc->width, sy = (double)s->height / sc->height;
+        cJSON *cj = cJSON_CreateObject();
+        cJSON_AddStringToObject(cj, "model", sc->camera_model);
+        cJSON_AddStringToObject(cj, "serial", "synthetic");
+        cJSON_AddNumberToObject(cj, "width", s->width);
+        cJSON_AddNumberToObject(cj, "height", s->height);
+        cJSON_AddNumberToObject(cj, "fx", sc->cam.fx * sx);
+        cJSON_AddNumberToObject(cj, "fy", sc->cam.fy * sy);
+        cJSON_AddNumberToObject(cj, "cx", (sc->cam.cx + 0.5) * sx - 0.5);
+        cJSON_AddNumberToObject(cj, "cy", (sc->cam.cy + 0.5) * sy - 0.5);
+        cJSON_AddNumberToObject(cj, "depth_scale", sc->cam.depth_scale);
+        cJSON_AddNumberToObject(cj, "baseline_m", sc->cam.baseline_m);
+        cJSON_AddStringToObject(cj, "label", sc->label);
+        cJSON_AddNumberToObject(cj, "scene_id", (double)scene);
+        cJSON_AddNumberToObject(cj, "frames", (double)s->per_scene);
+        cJSON_AddTrueToObject(cj, "synthetic");
+        char *txt = cJSON_Print(cj);
+        cJSON_Delete(cj);
+        if (!txt)
+                return -ENOMEM;
+        f = file_slot(bt, j, 4);
+        f->data = (uint8_t *)txt;
+        f->len = strlen(txt);
+        snprintf(f->name, sizeof(f->name), "scene_%06" PRId64 "/camera.json", scene);
+        return 0;
+}
 
 /* Sample j of the batch: noisy depth (drawn or decoded), clean depth and colour at the
  * stream's size, validity. Runs on a pool thread for the noise models. */
@@ -203,6 +363,8 @@ static void sample_make(void *arg, int j) {
                         oc[p] = 0;
                 ov[p] = od[p] > 0;
         }
+        if (k == 0 && s->out != OUT_ARRAYS)
+                k = sample_files(s, J->bt, j, c, s->ids[J->scene[j]], J->frame[j]);
         J->err[j] = k;
 }
 
@@ -218,7 +380,8 @@ static int produce(aug_stream *s, rsd_store *st) {
         J.scene = calloc((size_t)s->batch, sizeof(int));
         J.seed = calloc((size_t)s->batch, sizeof(uint64_t));
         J.err = calloc((size_t)s->batch, sizeof(int));
-        if (!cache || !J.scene || !J.seed || !J.err) {
+        J.frame = calloc((size_t)s->batch, sizeof(int64_t));
+        if (!cache || !J.scene || !J.seed || !J.err || !J.frame) {
                 k = fail(s, -ENOMEM, "out of memory");
                 goto out;
         }
@@ -262,23 +425,66 @@ static int produce(aug_stream *s, rsd_store *st) {
                 }
                 bt->index = b;
                 J.bt = bt;
+                int64_t g0 = s->start + b * s->batch;
+                bt->n = s->per_scene ? (int)RSD_MIN((int64_t)s->batch, s->total - g0) : s->batch;
+                if (bt->n <= 0) {
+                        /* a finite stream's end: one empty batch says so, then the producer stops */
+                        bt->n = 0;
+                        bt->end = true;
+                        uv_mutex_lock(&s->lock);
+                        s->ring[(s->head + s->count) % s->lookahead] = bt;
+                        s->count++;
+                        uv_mutex_unlock(&s->lock);
+                        uv_async_send(&s->a->async);
+                        break;
+                }
+                if (s->out != OUT_ARRAYS && !(bt->files = calloc((size_t)s->batch * FILES_PER_SAMPLE, sizeof(aug_file)))) {
+                        batch_free(bt);
+                        k = fail(s, -ENOMEM, "out of memory");
+                        goto out;
+                }
                 /* which scene and seed each sample gets, and the scenes loaded, on this thread */
                 size_t need = 0;
-                for (int j = 0; j < s->batch; j++) {
-                        uint64_t gi = (uint64_t)((b * s->batch + j) * s->world + s->rank);
-                        uint64_t h = rsd_hash64(s->seed ^ rsd_hash64(gi + 1));
-                        int si = (int)(h % (uint64_t)s->n_ids);
+                for (int j = 0; j < bt->n; j++) {
+                        uint64_t gi;
+                        int si;
+                        if (s->per_scene) {
+                                /* offline: keyed by (seed, scene, frame) alone, so a resumed run
+                                 * (another start, another batch size) writes the same frames */
+                                gi = (uint64_t)(g0 + j);
+                                si = (int)(gi / (uint64_t)s->per_scene);
+                                J.frame[j] = (int64_t)(gi % (uint64_t)s->per_scene);
+                                J.seed[j] = rsd_hash64(s->seed ^ rsd_hash64(((uint64_t)s->ids[si] << 32) ^
+                                                                            (uint64_t)J.frame[j]));
+                        } else {
+                                gi = (uint64_t)((b * s->batch + j) * s->world + s->rank);
+                                uint64_t h = rsd_hash64(s->seed ^ rsd_hash64(gi + 1));
+                                si = (int)(h % (uint64_t)s->n_ids);
+                                J.seed[j] = rsd_hash64(h + 0x51ed);
+                        }
                         if ((k = scene_get(s, st, cache, si, m)) < 0) {
                                 batch_free(bt);
                                 goto out;
                         }
                         J.scene[j] = si;
-                        J.seed[j] = rsd_hash64(h + 0x51ed);
+                        if (s->out != OUT_ARRAYS) {
+                                if ((k = scene_offline_prepare(s, &cache[si])) == 0 &&
+                                    (J.frame[j] == 0 || (int64_t)gi == s->start))
+                                        k = scene_files(s, bt, j, &cache[si], s->ids[si]);
+                                if (k < 0) {
+                                        fail(s, k, "scene %" PRId64 ": cannot encode its files: %s", s->ids[si],
+                                             strerror(-k));
+                                        batch_free(bt);
+                                        goto out;
+                                }
+                        }
                         size_t n = (size_t)cache[si].sc.width * (size_t)cache[si].sc.height;
                         need = RSD_MAX(need, n);
                         cJSON *e = cJSON_CreateObject();
                         cJSON_AddNumberToObject(e, "index", (double)gi);
                         cJSON_AddNumberToObject(e, "scene", (double)s->ids[si]);
+                        if (s->per_scene)
+                                cJSON_AddNumberToObject(e, "frame", (double)J.frame[j]);
                         cJSON_AddItemToArray(bt->samples, e);
                 }
                 if (need > J.tmp_n) {
@@ -298,11 +504,19 @@ static int produce(aug_stream *s, rsd_store *st) {
                 /* The noise models draw samples on the pool, in parallel; the VAE generator is
                  * one network whose GEMMs already use the pool, so its samples go one by one. */
                 if (g)
-                        for (int j = 0; j < s->batch; j++)
+                        for (int j = 0; j < bt->n; j++)
                                 sample_make(&J, j);
                 else
-                        rsd_nn_parallel_for(s->batch, sample_make, &J);
-                for (int j = 0; j < s->batch; j++)
+                        rsd_nn_parallel_for(bt->n, sample_make, &J);
+                if (bt->files) {
+                        /* the used slots, in order */
+                        int nf = 0;
+                        for (int i = 0; i < bt->n * FILES_PER_SAMPLE; i++)
+                                if (bt->files[i].data)
+                                        bt->files[nf++] = bt->files[i];
+                        bt->n_files = nf;
+                }
+                for (int j = 0; j < bt->n; j++)
                         if ((k = J.err[j]) < 0) {
                                 fail(s, k, "scene %" PRId64 ": generating a frame failed: %s", s->ids[J.scene[j]],
                                      strerror(-k));
@@ -322,12 +536,16 @@ out:
                 if (cache[i].loaded) {
                         rsd_noise_scene_free(&cache[i].sc);
                         rsd_noise_plan_free(cache[i].plan);
+                        free(cache[i].color_png);
+                        free(cache[i].clean);
+                        free(cache[i].color);
                 }
         free(cache);
         free(J.tmp);
         free(J.scene);
         free(J.seed);
         free(J.err);
+        free(J.frame);
         rsd_noise_model_free(m);
         rsd_vae_gen_free(g);
         rsd_model_version_done(&v);
@@ -367,15 +585,42 @@ static void stream_free(aug_stream *s) {
 
 /* Answers r with the oldest batch of s (taken off the ring). */
 static void batch_reply(aug_stream *s, aug_batch *b, rsd_reply *r) {
-        int64_t B = s->batch, H = s->height, W = s->width;
+        int64_t B = b->n, H = s->height, W = s->width;     /* a finite stream's last batch: fewer */
         int64_t shape3[3] = {B, H, W}, shape4[4] = {B, H, W, 3};
         size_t n = (size_t)(B * H * W);
         r->result = cJSON_CreateObject();
         cJSON_AddNumberToObject(r->result, "stream", (double)s->id);
         cJSON_AddNumberToObject(r->result, "index", (double)b->index);
+        if (b->end) {
+                cJSON_AddTrueToObject(r->result, "end");
+                cJSON_AddItemToObject(r->result, "samples", b->samples);
+                b->samples = NULL;
+                batch_free(b);
+                s->ended = true;
+                return;
+        }
         cJSON_AddNumberToObject(r->result, "generate_s", b->generate_s);
         cJSON_AddItemToObject(r->result, "samples", b->samples);
         b->samples = NULL;
+        if (b->files) {
+                int k = 0;
+                for (int i = 0; i < b->n_files; i++) {
+                        aug_file *f = &b->files[i];
+                        int64_t len = (int64_t)f->len;
+                        k |= f->ndim ? rsd_reply_attach(r, f->name, "<f4", NULL, 2, f->shape, f->data, f->len)
+                                     : rsd_reply_attach(r, f->name, "|u1", strstr(f->name, ".png") ? "png" : NULL, 1,
+                                                        &len, f->data, f->len);
+                        f->data = NULL;
+                }
+                batch_free(b);
+                if (k < 0) {
+                        cJSON_Delete(r->result);
+                        r->result = NULL;
+                        rsd_reply_error(r, RSD_RPC_INTERNAL_ERROR, "out of memory");
+                }
+                s->delivered++;
+                return;
+        }
         int k = rsd_reply_attach(r, "depth", "<f4", NULL, 3, shape3, b->depth, n * sizeof(float));
         b->depth = NULL;
         k |= rsd_reply_attach(r, "clean", "<f4", NULL, 3, shape3, b->clean, n * sizeof(float));
@@ -562,8 +807,8 @@ static int scene_size(rsd_store *st, int64_t id, int *w, int *h) {
 
 int rsd_rpc_augment_open(rsd_daemon *d, rsd_client *c, const cJSON *params, rsd_reply *r) {
         rsd_augment *a = d->augment;
-        const char *gen, *label, *gt;
-        int64_t batch, width, height, seed, rank, world, lookahead;
+        const char *gen, *label, *gt, *files;
+        int64_t batch, width, height, seed, rank, world, lookahead, per_scene, start;
         if (!a)
                 return rsd_rpc_no_jobs(d, r);
         if (rsd_rpc_param_str(r, params, "generator", 80, &gen) < 0 ||
@@ -574,8 +819,19 @@ int rsd_rpc_augment_open(rsd_daemon *d, rsd_client *c, const cJSON *params, rsd_
             rsd_rpc_param_int(r, params, "seed", false, 1, 0, INT64_MAX, &seed) < 0 ||
             rsd_rpc_param_int(r, params, "world", false, 1, 1, 1024, &world) < 0 ||
             rsd_rpc_param_int(r, params, "rank", false, 0, 0, 1023, &rank) < 0 ||
-            rsd_rpc_param_int(r, params, "lookahead", false, 4, 1, MAX_LOOKAHEAD, &lookahead) < 0)
+            rsd_rpc_param_int(r, params, "lookahead", false, 4, 1, MAX_LOOKAHEAD, &lookahead) < 0 ||
+            rsd_rpc_param_int(r, params, "per_scene", false, 0, 1, 1000000, &per_scene) < 0 ||
+            rsd_rpc_param_int(r, params, "start", false, 0, 0, INT64_MAX, &start) < 0 ||
+            rsd_rpc_param_str(r, params, "files", 8, &files) < 0)
                 return r->error_code;
+        if (files && strcmp(files, "png") && strcmp(files, "npy"))
+                return rsd_reply_error(r, RSD_RPC_INVALID_PARAMS, "parameter \"files\" must be png or npy");
+        if ((files || start) && !per_scene)
+                return rsd_reply_error(r, RSD_RPC_INVALID_PARAMS, "\"files\" and \"start\" need \"per_scene\" "
+                                       "(a finite stream)");
+        if (per_scene && world > 1)
+                return rsd_reply_error(r, RSD_RPC_INVALID_PARAMS, "a finite stream (\"per_scene\") is not split "
+                                       "by rank: give \"start\" ranges instead");
         if (!gen)
                 return rsd_reply_error(r, RSD_RPC_INVALID_PARAMS, "missing parameter \"generator\" (a model name, "
                                        "NAME@VERSION, or \"naive\")");
@@ -599,6 +855,9 @@ int rsd_rpc_augment_open(rsd_daemon *d, rsd_client *c, const cJSON *params, rsd_
         s->world = (int)world;
         s->lookahead = (int)lookahead;
         s->gt = gt && strcmp(gt, "truth") == 0 ? RSD_NOISE_GT_TRUTH : RSD_NOISE_GT_PROXY;
+        s->per_scene = per_scene;
+        s->start = start;
+        s->out = !files ? OUT_ARRAYS : strcmp(files, "png") == 0 ? OUT_PNG : OUT_NPY;
         uv_mutex_init(&s->lock);
         uv_cond_init(&s->cond);
         cJSON *gj = cJSON_CreateObject();
@@ -700,6 +959,15 @@ int rsd_rpc_augment_open(rsd_daemon *d, rsd_client *c, const cJSON *params, rsd_
                 s->width = (int)width;
                 s->height = (int)height;
         }
+        if (per_scene) {
+                s->total = per_scene * s->n_ids;
+                if (start >= s->total) {
+                        k = rsd_reply_error(r, RSD_RPC_INVALID_PARAMS, "parameter \"start\" is %" PRId64 " but the "
+                                            "stream has %" PRId64 " samples (%d scenes x %" PRId64 ")", start, s->total,
+                                            s->n_ids, per_scene);
+                        goto fail;
+                }
+        }
         /* one answer is one write: keep it within what a client's queue holds */
         double bytes = 13.0 * s->batch * s->width * s->height;
         if (bytes > (double)MAX_BATCH_BYTES) {
@@ -732,6 +1000,16 @@ int rsd_rpc_augment_open(rsd_daemon *d, rsd_client *c, const cJSON *params, rsd_
         cJSON_AddNumberToObject(r->result, "batch", s->batch);
         cJSON_AddNumberToObject(r->result, "width", s->width);
         cJSON_AddNumberToObject(r->result, "height", s->height);
+        if (per_scene) {
+                cJSON_AddNumberToObject(r->result, "per_scene", (double)per_scene);
+                cJSON_AddNumberToObject(r->result, "start", (double)start);
+                cJSON_AddNumberToObject(r->result, "total", (double)s->total);
+                cJSON_AddNumberToObject(r->result, "seed", (double)seed);
+        }
+        if (files) {
+                cJSON_AddStringToObject(r->result, "files", files);
+                return 0;
+        }
         cJSON *arrays = cJSON_AddArrayToObject(r->result, "arrays");
         const char *names[4] = {"depth", "clean", "color", "valid"}, *dtypes[4] = {"<f4", "<f4", "|u1", "|u1"};
         for (int i = 0; i < 4; i++) {
@@ -776,6 +1054,14 @@ int rsd_rpc_augment_next(rsd_daemon *d, rsd_client *c, const cJSON *params, rsd_
         if (s->waiting)
                 return rsd_reply_error(r, RSD_RPC_INVALID_STATE, "an augment.next of stream %" PRId64 " is pending",
                                        id);
+        if (s->ended) {
+                r->result = cJSON_CreateObject();
+                cJSON_AddNumberToObject(r->result, "stream", (double)id);
+                cJSON_AddNumberToObject(r->result, "index", (double)(s->total - s->start + s->batch - 1) / s->batch);
+                cJSON_AddTrueToObject(r->result, "end");
+                cJSON_AddArrayToObject(r->result, "samples");
+                return 0;
+        }
         aug_batch *b = take(s);
         if (b) {
                 batch_reply(s, b, r);

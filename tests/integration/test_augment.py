@@ -9,9 +9,12 @@ import sys
 
 sys.dont_write_bytecode = True
 import os
+import json
 import pickle
+import signal
 import socket
 import subprocess
+import time
 import unittest
 
 import noiseloop
@@ -257,6 +260,127 @@ class Augment(rsdtest.RsdTestCase):
         c.call("daemon.status")
 
     # -- (c) consumers that disconnect mid-stream
+    # -- (e) offline augmentation: rsdctl augment run
+    def read_png(self, path):
+        """The pixels; 16-bit greyscale PNGs (IHDR bit depth 16, colour type 0) as uint16."""
+        from PIL import Image
+        with open(path, "rb") as f:
+            head = f.read(26)
+        with Image.open(path) as im:
+            a = np.array(im)
+        return a.astype(np.uint16) if head[24:26] == bytes([16, 0]) else a
+
+    def test_offline(self):
+        d = self.daemon()
+        c = self.client(d)
+        c.call("events.subscribe", {"topics": ["job"]})
+        c.call("model.create", {"name": "m"})
+        fit = noiseloop.run_job(self, c, "model.fit", {"name": "m", "scenes": self.ids, "max_pixels": 4000,
+                                                       "samples": 4})
+        rc = self.rsd_client(d)
+        gts = {sid: rc.call_arrays("scene.gt", id=sid)[1] for sid in self.ids}
+        out = os.path.join(d.dir, "aug")
+        res = self.assertCtl(d.rsdctl("augment", "run", "--generator", "m", "--per-scene", 7, "--out", out,
+                                      "--batch", 3, json_out=True))
+        j = res.json
+        self.assertEqual((j["total"], j["resumed_from"], j["files"], j["seed"]), (14, 0, "png", 1), res)
+        self.assertEqual((j["generator"]["name"], j["generator"]["version"], j["generator"]["kind"]),
+                         ("m", fit["version"], "physical"))
+        with open(os.path.join(out, "manifest.json")) as f:
+            man = json.load(f)
+        self.assertTrue(man["complete"])
+        self.assertEqual((man["format"], man["written"], man["per_scene"], man["scenes"]),
+                         ("rsd-augment/1", 14, 7, self.ids))
+        self.assertEqual(len(man["frames"]), 14)
+        self.assertEqual([(f["scene"], f["frame"]) for f in man["frames"]],
+                         [(s, k) for s in self.ids for k in range(7)])
+        for sid in self.ids:
+            sdir = os.path.join(out, "scene_%06d" % sid)
+            with open(os.path.join(sdir, "camera.json")) as f:
+                cam = json.load(f)
+            self.assertEqual((cam["width"], cam["height"], cam["scene_id"], cam["synthetic"]), (W, H, sid, True))
+            gt = gts[sid]["proxy_gt"]
+            np.testing.assert_array_equal(np.load(os.path.join(sdir, "proxy_gt.npy")), np.where(gt > 0, gt, 0))
+            scale = cam["depth_scale"]
+            for fr in [f for f in man["frames"] if f["scene"] == sid]:
+                depth = self.read_png(os.path.join(out, fr["depth"]))
+                color = self.read_png(os.path.join(out, fr["color"]))
+                self.assertEqual((depth.dtype, depth.shape), (np.dtype(np.uint16), (H, W)), fr)
+                np.testing.assert_array_equal(color, gts[sid]["color_median"], fr["color"])
+                self.assertFalse(depth[gt == 0].any(), "depth where the clean depth is a hole: %s" % fr["depth"])
+                m = (depth > 0) & (gt > 0)
+                self.assertTrue(((gt > 0) & (depth == 0)).any(), "no dropout in %s" % fr["depth"])
+                err = np.abs(depth[m] * scale - gt[m])
+                self.assertTrue((err > 0).any() and float(np.median(err)) < 0.5, fr["depth"])
+        # the frames differ from each other (one seed per frame), and the same command again
+        # is a complete run that leaves them alone
+        a0 = self.read_png(os.path.join(out, man["frames"][0]["depth"]))
+        a1 = self.read_png(os.path.join(out, man["frames"][1]["depth"]))
+        self.assertFalse(np.array_equal(a0, a1))
+        again = self.assertCtl(d.rsdctl("augment", "run", "--generator", "m", "--per-scene", 7, "--out", out))
+        self.assertIn("complete run", again.stdout)
+        # other settings into the same directory are refused; bad usage
+        for args, rc_want, msg in [(["--generator", "m", "--per-scene", 8], 3, "--per-scene"),
+                                   (["--generator", "m", "--per-scene", 7, "--seed", 2], 3, "--seed"),
+                                   (["--generator", "naive", "--per-scene", 7], 3, "--generator"),
+                                   (["--generator", "m", "--per-scene", 7, "--scenes", self.ids[0]], 3, "scenes")]:
+            bad = d.rsdctl("augment", "run", "--out", out, *args)
+            self.assertEqual(bad.rc, rc_want, bad)
+            self.assertIn(msg, bad.stderr, bad)
+        for args, rc_want, msg in [(["--per-scene", 2], 3, "--generator"), (["--generator", "m"], 3, "--per-scene"),
+                                   (["--generator", "m", "--per-scene", 0], 3, "--per-scene"),
+                                   (["--generator", "m", "--per-scene", 2, "--format", "jpg"], 3, "--format"),
+                                   (["--generator", "nope", "--per-scene", 2], 1, "nope")]:
+            bad = d.rsdctl("augment", "run", "--out", os.path.join(d.dir, "bad"), *args)
+            self.assertEqual(bad.rc, rc_want, bad)
+            self.assertIn(msg, bad.stderr, bad)
+        self.assertFalse(os.path.exists(os.path.join(d.dir, "bad", "manifest.json")))
+
+        # reproducible for a seed, whatever the batch size, and across an interruption: a run
+        # stopped by Ctrl-C and run again writes byte for byte what an uninterrupted one does
+        common = ["--generator", "m", "--per-scene", 1500, "--format", "npy", "--width", 32, "--height", 24,
+                  "--seed", 4]
+        whole = os.path.join(d.dir, "whole")
+        self.assertCtl(d.rsdctl("augment", "run", "--out", whole, "--batch", 16, *common))
+        part = os.path.join(d.dir, "part")
+        proc = subprocess.Popen([rsdtest.RSDCTL, "--socket", d.sock, "augment", "run", "--out", part,
+                                 "--batch", "1"] + [str(a) for a in common],
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        deadline = time.monotonic() + 60
+        written = 0
+        while time.monotonic() < deadline and proc.poll() is None and written < 20:
+            try:
+                with open(os.path.join(part, "manifest.json")) as f:
+                    written = json.load(f)["written"]
+            except (OSError, ValueError):
+                pass
+            time.sleep(0.01)
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=60)
+        with open(os.path.join(part, "manifest.json")) as f:
+            stopped = json.load(f)
+        self.assertEqual(proc.returncode, -signal.SIGINT, err)
+        self.assertIn("run the same command again", err)
+        self.assertFalse(stopped["complete"])
+        self.assertTrue(0 < stopped["written"] < 3000, stopped["written"])
+        res = self.assertCtl(d.rsdctl("augment", "run", "--out", part, "--batch", 7, *common, json_out=True))
+        self.assertEqual(res.json["resumed_from"], stopped["written"])
+        names = sorted(os.path.relpath(os.path.join(r, f), whole) for r, _, fs in os.walk(whole) for f in fs)
+        self.assertEqual(len(names), 2 * 1500 * 2 + 2 * 3 + 1)
+        for name in names:
+            with open(os.path.join(whole, name), "rb") as f1, open(os.path.join(part, name), "rb") as f2:
+                self.assertEqual(f1.read(), f2.read(), name)
+        z = np.load(os.path.join(whole, "scene_%06d" % self.ids[0], "depth", "000042.npy"))
+        self.assertEqual((z.dtype, z.shape), (np.dtype(np.float32), (24, 32)))
+
+        # a scene directory imports as an export
+        before = {s["id"] for s in c.call("scene.list")["scenes"]}
+        self.assertCtl(d.rsdctl("scene", "import", os.path.join(out, "scene_%06d" % self.ids[1])))
+        new = [s["id"] for s in c.call("scene.list")["scenes"] if s["id"] not in before]
+        self.assertEqual(len(new), 1)
+        scene = c.call("scene.get", {"id": new[0]})
+        self.assertEqual((scene["frames_stored"], scene["width"], scene["height"]), (7, W, H))
+
     def test_consumers_that_vanish(self):
         d = self.daemon()
         status = self.client(d)
