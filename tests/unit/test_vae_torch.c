@@ -532,6 +532,15 @@ int main(int argc, char **argv) {
                 return 2;
         }
         const char *python = argc > 2 && access(argv[2], X_OK) == 0 ? argv[2] : NULL;
+        if (python) {
+                /* the PyTorch load of the export needs torch (python3-torch); CI machines may not have it */
+                char cmd[4200];
+                snprintf(cmd, sizeof(cmd), "'%s' -c 'import torch' 2>/dev/null", python);
+                if (system(cmd) != 0) {
+                        printf("PyTorch is not installed for %s: the strict load of the export is skipped\n", python);
+                        python = NULL;
+                }
+        }
         for (size_t i = 0; i < sizeof(names) / sizeof(*names); i++) {
                 fixture fx = {};
                 if (fixture_open(&fx, argv[1], names[i]) < 0) {
