@@ -178,11 +178,10 @@ __attribute__((constructor)) static void zig_tables(void) {
         }
 }
 
-double rsd_splitmix_gauss(rsd_splitmix *r) {
+double rsd_gauss_from(uint64_t u, rsd_splitmix *r) {
         for (;;) {
-                uint64_t u = rsd_splitmix_next(r);
                 int i = (int)(u & (ZIG_LAYERS - 1));
-                int32_t hz = (int32_t)(uint32_t)(u >> 32);
+                int32_t hz = (int32_t)(uint32_t)(u >> 8);
                 uint32_t mag = hz < 0 ? (uint32_t)(-(int64_t)hz) : (uint32_t)hz;
                 double x = hz * zig_w[i];
                 if (mag < zig_k[i])
@@ -199,5 +198,10 @@ double rsd_splitmix_gauss(rsd_splitmix *r) {
                 double f = zig_f[i] + rsd_splitmix_uniform(r) * (zig_f[i - 1] - zig_f[i]);
                 if (f < exp(-0.5 * x * x))
                         return x;
+                u = rsd_splitmix_next(r);
         }
+}
+
+double rsd_splitmix_gauss(rsd_splitmix *r) {
+        return rsd_gauss_from(rsd_splitmix_next(r), r);
 }

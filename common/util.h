@@ -49,6 +49,9 @@ static inline double rsd_splitmix_uniform(rsd_splitmix *r) {   /* [0, 1) */
  * of calls, against Box–Muller's log, sqrt and cos. The layer index and the magnitude come
  * from different bits of the draw (Doornik 2005: shared bits correlate them). */
 double rsd_splitmix_gauss(rsd_splitmix *r);
+/* The same from 40 random bits already drawn (7 for the layer, 32 for the magnitude and sign);
+ * r supplies more only when the ziggurat rejects. */
+double rsd_gauss_from(uint64_t bits40, rsd_splitmix *r);
 
 #define RSD_ARRAY_SIZE(a) (sizeof(a) / sizeof((a)[0]))
 #define RSD_MIN(a, b) ((a) < (b) ? (a) : (b))

@@ -154,6 +154,10 @@ static int scene_get(aug_stream *s, rsd_store *st, scene_cache *cache, int i, co
         int k = rsd_noise_scene_load(st, s->ids[i], s->gt, &c->sc, err, sizeof(err));
         if (k < 0)
                 return fail(s, k, "%s", err);
+        size_t npx = (size_t)c->sc.width * (size_t)c->sc.height;
+        for (size_t p = 0; p < npx; p++)        /* holes as 0, once: samples copy the clean depth */
+                if (!(c->sc.gt_m[p] > 0) || !isfinite(c->sc.gt_m[p]))
+                        c->sc.gt_m[p] = 0;
         if (m) {
                 c->sc.cam.kind = rsd_noise_model_camera(m); /* the model's camera, as model.compare does */
                 size_t n = (size_t)c->sc.width * (size_t)c->sc.height;
@@ -328,7 +332,23 @@ static void sample_make(void *arg, int j) {
         rsd_noise_scene *sc = &c->sc;
         size_t n = (size_t)sc->width * (size_t)sc->height, out_n = (size_t)s->width * (size_t)s->height;
         float *tmp = J->tmp + (size_t)j * J->tmp_n;
+        float *od = J->bt->depth + (size_t)j * out_n, *oc = J->bt->clean + (size_t)j * out_n;
+        uint8_t *ocol = J->bt->color + (size_t)j * out_n * 3, *ov = J->bt->valid + (size_t)j * out_n;
+        bool same = sc->width == s->width && sc->height == s->height;
         int k;
+        if (!J->g && same) {
+                /* the common case: drawn straight into the batch, nothing to convert or resize */
+                k = rsd_noise_plan_sample_metres(c->plan, J->seed[j], 0, sc->height, od, ov);
+                memcpy(oc, sc->gt_m, n * sizeof(float));
+                if (sc->color)
+                        memcpy(ocol, sc->color, n * 3);
+                else
+                        memset(ocol, 0, n * 3);
+                if (k == 0 && s->out != OUT_ARRAYS)
+                        k = sample_files(s, J->bt, j, c, s->ids[J->scene[j]], J->frame[j]);
+                J->err[j] = k;
+                return;
+        }
         if (J->g) {
                 k = rsd_vae_gen_frames(J->g, sc->gt_m, sc->color, sc->width, sc->height, 1, J->seed[j], tmp);
         } else {
@@ -338,9 +358,6 @@ static void sample_make(void *arg, int j) {
                 for (size_t p = n; k == 0 && p-- > 0;)
                         tmp[p] = (float)(z16[p] * sc->cam.depth_scale);
         }
-        float *od = J->bt->depth + (size_t)j * out_n, *oc = J->bt->clean + (size_t)j * out_n;
-        uint8_t *ocol = J->bt->color + (size_t)j * out_n * 3;
-        bool same = sc->width == s->width && sc->height == s->height;
         if (k == 0 && same) {
                 memcpy(od, tmp, n * sizeof(float));
                 memcpy(oc, sc->gt_m, n * sizeof(float));
@@ -355,7 +372,6 @@ static void sample_make(void *arg, int j) {
                          : rsd_image_resize_u8(sc->color, sc->width, sc->height, 3, ocol, s->width, s->height, 0);
         else if (k == 0)
                 memset(ocol, 0, out_n * 3);
-        uint8_t *ov = J->bt->valid + (size_t)j * out_n;
         for (size_t p = 0; k == 0 && p < out_n; p++) {
                 if (!(od[p] > 0) || !isfinite(od[p]))
                         od[p] = 0;

@@ -241,5 +241,9 @@ int rsd_noise_plan_new(const rsd_noise_model *m, const rsd_noise_camera *cam, co
 /* Draws rows [row0, row1) of the frame for seed into out, a whole frame's buffer; several
  * threads may draw disjoint rows of one plan. The frame is rsd_noise_model_sample's. */
 int rsd_noise_plan_sample(const rsd_noise_plan *p, uint64_t seed, int row0, int row1, uint16_t *out);
+/* The same frame in metres (Z16 value × depth scale, 0 = dropout) and its validity (1 where
+ * depth > 0), written straight into a consumer's buffers. */
+int rsd_noise_plan_sample_metres(const rsd_noise_plan *p, uint64_t seed, int row0, int row1, float *depth,
+                                 uint8_t *valid);
 size_t rsd_noise_plan_bytes(const rsd_noise_plan *p);
 void rsd_noise_plan_free(rsd_noise_plan *p);

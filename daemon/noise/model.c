@@ -348,6 +348,7 @@ typedef struct plan_mix {
 struct rsd_noise_plan {
         int width, height;
         double fB, scale;
+        double fB_units;        /* fB / scale: depth units times disparity */
         plan_px *px;
         plan_mix *mix;  /* sorted by pixel */
         size_t n_mix;
@@ -383,6 +384,7 @@ int rsd_noise_plan_new(const rsd_noise_model *m, const rsd_noise_camera *cam, co
         p->height = cam->height;
         p->fB = cam->fx * cam->baseline_m;
         p->scale = cam->depth_scale;
+        p->fB_units = p->fB / p->scale;
         size_t cap = 0;
         p->px = malloc(n * sizeof(*p->px));
         p->row_mix = malloc(((size_t)cam->height + 1) * sizeof(*p->row_mix));
@@ -423,49 +425,70 @@ oom:
         return -ENOMEM;
 }
 
-/* One return of one pixel; 0 is a dropout. The draws: dropout, then the mixture component
- * (and where in between, for a flying pixel), then the Gaussian. */
+/* One return of one pixel in depth units; 0 is a dropout. The pixel's stream is keyed by
+ * (seed, pixel). Its first draw is the seed's hash itself and serves twice: 24 bits for the
+ * dropout, 40 for the ziggurat's normal; the mixture and the ziggurat's rare rejections
+ * take further draws. */
 static inline uint16_t plan_draw(const rsd_noise_plan *p, const plan_px *q, const plan_mix *mx,
-                                 rsd_splitmix *rng) {
-        if (rsd_splitmix_uniform(rng) < q->p)
+                                 uint64_t key, size_t i) {
+        uint64_t u0 = rsd_hash64(key + i);
+        if ((double)(u0 >> 40) * 0x1.0p-24 < q->p)
                 return 0;
+        rsd_splitmix rng = {u0};
         double D = q->d;
         if (mx) {
-                double x = rsd_splitmix_uniform(rng);
+                double x = rsd_splitmix_uniform(&rng);
                 if (x < mx->w_alt)
                         D = mx->d_alt;
                 else if (x < (double)mx->w_alt + mx->w_fly)
-                        D = q->d + ((double)mx->d_alt - q->d) * rsd_splitmix_uniform(rng);
+                        D = q->d + ((double)mx->d_alt - q->d) * rsd_splitmix_uniform(&rng);
         }
         if (q->sd > 0)
-                D += q->sd * rsd_splitmix_gauss(rng);
+                D += q->sd * rsd_gauss_from(u0 & ((UINT64_C(1) << 40) - 1), &rng);
         if (q->grid > 0)
                 D = rint(D / q->grid) * q->grid;
         if (!(D > 0))
                 return 0;
-        double v = rint(p->fB / D / p->scale);
+        double v = rint(p->fB_units / D);
         return v >= 1 && v <= 65535 ? (uint16_t)v : 0;
 }
+
+/* Rows [row0, row1) of the frame; per pixel, emit(index, depth units). */
+#define PLAN_SAMPLE_ROWS(p, seed, row0, row1, EMIT)                                                   \
+        do {                                                                                         \
+                uint64_t key_ = rsd_hash64((seed) ^ 0x6e6f697365ULL); /* "noise" */                  \
+                const plan_mix *mx_ = (p)->mix + (p)->row_mix[row0], *end_ = (p)->mix + (p)->row_mix[row1]; \
+                size_t last_ = (size_t)(row1) * (size_t)(p)->width;                                  \
+                for (size_t i_ = (size_t)(row0) * (size_t)(p)->width; i_ < last_; i_++) {            \
+                        const plan_px *q_ = &(p)->px[i_];                                            \
+                        uint16_t v_ = 0;                                                             \
+                        if (q_->p < 1) {                                                             \
+                                const plan_mix *m_ = mx_ < end_ && mx_->index == i_ ? mx_++ : NULL;  \
+                                v_ = plan_draw(p, q_, m_, key_, i_);                                 \
+                        }                                                                            \
+                        EMIT(i_, v_);                                                                \
+                }                                                                                    \
+        } while (0)
 
 int rsd_noise_plan_sample(const rsd_noise_plan *p, uint64_t seed, int row0, int row1, uint16_t *out) {
         if (!p || !out || row0 < 0 || row1 > p->height || row0 > row1)
                 return -EINVAL;
-        uint64_t key = rsd_hash64(seed ^ 0x6e6f697365ULL); /* "noise" */
-        const plan_mix *mx = p->mix + p->row_mix[row0], *mx_end = p->mix + p->row_mix[row1];
-        size_t end = (size_t)row1 * (size_t)p->width;
-        for (size_t i = (size_t)row0 * (size_t)p->width; i < end; i++) {
-                const plan_px *q = &p->px[i];
-                if (q->p >= 1) {
-                        out[i] = 0;
-                        continue;
-                }
-                rsd_splitmix rng = {rsd_hash64(key + i)};
-                const plan_mix *m = mx < mx_end && mx->index == i ? mx++ : NULL;
-                out[i] = plan_draw(p, q, m, &rng);
-        }
+#define EMIT_Z16(i, v) (out[i] = (v))
+        PLAN_SAMPLE_ROWS(p, seed, row0, row1, EMIT_Z16);
+#undef EMIT_Z16
         return 0;
 }
 
+int rsd_noise_plan_sample_metres(const rsd_noise_plan *p, uint64_t seed, int row0, int row1, float *depth,
+                                 uint8_t *valid) {
+        if (!p || !depth || !valid || row0 < 0 || row1 > p->height || row0 > row1)
+                return -EINVAL;
+        float scale = (float)p->scale;
+#define EMIT_M(i, v) (depth[i] = (float)(v) * scale, valid[i] = (v) != 0)
+        PLAN_SAMPLE_ROWS(p, seed, row0, row1, EMIT_M);
+#undef EMIT_M
+        return 0;
+}
 
 int rsd_noise_model_sample(const rsd_noise_model *m, const rsd_noise_camera *cam,
                            const float *clean, const rsd_pixel_features *feat, uint64_t seed,
