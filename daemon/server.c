@@ -225,6 +225,61 @@ static int client_send_json(rsd_client *c, const cJSON *msg, rsd_attachment *att
         return client_write(c, line, len, atts, n_atts, is_event);
 }
 
+bool rsd_client_output_idle(const rsd_client *c) {
+        return c->queued == 0 && !c->closing;
+}
+
+void rsd_reply_pass_fd(rsd_reply *r, int fd) {
+        r->with_fd = true;
+        r->fd = fd;
+}
+
+/* The line with fd as SCM_RIGHTS, written directly: libuv cannot send a descriptor on a
+ * non-IPC pipe, and with nothing queued for this client a direct write cannot overtake or
+ * split another. Whatever the socket does not take at once goes on through the queue. */
+static int client_send_line_with_fd(rsd_client *c, char *line, size_t len, int fd) {
+        if (!rsd_client_output_idle(c)) {
+                free(line);
+                return -EBUSY;
+        }
+        uv_os_fd_t sock;
+        if (uv_fileno((uv_handle_t *)&c->pipe, &sock) < 0) {
+                free(line);
+                return -EBADF;
+        }
+        char ctl[CMSG_SPACE(sizeof(int))] = {0};
+        struct iovec iov = {.iov_base = line, .iov_len = len};
+        struct msghdr mh = {.msg_iov = &iov, .msg_iovlen = 1, .msg_control = ctl, .msg_controllen = sizeof(ctl)};
+        struct cmsghdr *cm = CMSG_FIRSTHDR(&mh);
+        cm->cmsg_level = SOL_SOCKET;
+        cm->cmsg_type = SCM_RIGHTS;
+        cm->cmsg_len = CMSG_LEN(sizeof(int));
+        memcpy(CMSG_DATA(cm), &fd, sizeof(int));
+        ssize_t n;
+        do
+                n = sendmsg(sock, &mh, MSG_NOSIGNAL | MSG_DONTWAIT);
+        while (n < 0 && errno == EINTR);
+        if (n < 0) {
+                int k = -errno;
+                free(line);
+                client_close(c);
+                return k;
+        }
+        if ((size_t)n == len) {
+                free(line);
+                return 0;
+        }
+        char *rest = malloc(len - (size_t)n);
+        if (!rest) {
+                free(line);
+                client_close(c);
+                return -ENOMEM;
+        }
+        memcpy(rest, line + n, len - (size_t)n);
+        free(line);
+        return client_write(c, rest, len - (size_t)n, NULL, 0, false);
+}
+
 static void client_send_error(rsd_client *c, const cJSON *id, int code, const char *message) {
         cJSON *m = rsd_msg_error(id, code, message, NULL);
         client_send_json(c, m, NULL, 0, false);
@@ -244,6 +299,17 @@ static void send_reply(rsd_client *c, const cJSON *id, rsd_reply *r) {
                 if (r->n_atts && result)
                         rsd_msg_add_attachments(result, r->atts, r->n_atts);
                 msg = rsd_msg_result(id, result);
+                if (r->with_fd) {
+                        size_t len;
+                        char *line = rsd_msg_print_line(msg, &len);
+                        int k = line ? client_send_line_with_fd(c, line, len, r->fd) : -ENOMEM;
+                        if (k < 0)
+                                log_warning("client %u: cannot pass a descriptor with an answer: %s", c->id,
+                                            strerror(-k));
+                        rsd_reply_done(r);
+                        cJSON_Delete(msg);
+                        return;
+                }
                 /* ownership of the attachment buffers passes to the write */
                 client_send_json(c, msg, r->atts, r->n_atts, false);
                 r->n_atts = 0;

@@ -36,7 +36,17 @@ typedef struct rsd_reply {
         rsd_client *client;
         const cJSON *id;
         bool deferred;
+        /* rsd_reply_pass_fd: a descriptor that goes with the answer (SCM_RIGHTS) */
+        bool with_fd;
+        int fd;
 } rsd_reply;
+
+/* The answer carries fd to the client as SCM_RIGHTS (the server does not close it). Only
+ * for an answer sent at once, on a connection with nothing else queued for output
+ * (rsd_client_output_idle): the descriptor rides on the answer's first byte, which must not
+ * wait behind a libuv write. */
+void rsd_reply_pass_fd(rsd_reply *r, int fd);
+bool rsd_client_output_idle(const rsd_client *c);
 
 /* In a handler: the answer comes later (rsd_deferred_send), e.g. when data a client waits
  * for is ready; the loop goes on meanwhile. NULL for a notification (no id) or without

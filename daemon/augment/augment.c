@@ -7,6 +7,8 @@
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
+#include <fcntl.h>
+#include <sys/mman.h>
 #include <sys/resource.h>
 #include <sys/syscall.h>
 #include <unistd.h>
@@ -26,6 +28,8 @@
 #define MAX_STREAMS 8
 #define MAX_LOOKAHEAD 16
 #define MAX_BATCH_BYTES (64 << 20)
+#define MAX_SLOTS (MAX_LOOKAHEAD + 3)
+enum { SLOT_FREE, SLOT_BUSY /* the producer's or queued */, SLOT_HELD /* delivered, not released */ };
 #define NAIVE_EFFECTS "random_dropout,gaussian_noise"
 
 typedef enum gen_kind { GEN_PHYSICAL, GEN_VAE, GEN_NAIVE } gen_kind;
@@ -51,6 +55,7 @@ typedef struct aug_batch {
         bool end;               /* a finite stream's end: no samples */
         aug_file *files;        /* OUT_PNG/OUT_NPY */
         int n_files;
+        int slot;               /* shared-memory transport: the arrays live in this slot; -1: on the heap */
         float *depth, *clean;
         uint8_t *color, *valid;
         cJSON *samples;
@@ -74,6 +79,13 @@ typedef struct aug_stream {
         int64_t per_scene, start, total;
         out_kind out;
         bool ended;                     /* loop side: the end was delivered */
+        /* shared-memory transport: n_slots slots of slot_bytes in a sealed memfd the client
+         * maps; the producer fills only free slots, the client releases what it got */
+        int shm_fd;
+        uint8_t *shm;
+        size_t slot_bytes;
+        int n_slots;
+        uint8_t slot_state[MAX_SLOTS];  /* under lock */
         /* the producer */
         uv_thread_t thread;
         bool started;
@@ -101,6 +113,8 @@ struct rsd_augment {
 static void batch_free(aug_batch *b) {
         if (!b)
                 return;
+        if (b->slot >= 0)
+                b->depth = b->clean = NULL, b->color = b->valid = NULL; /* the slot's, not ours */
         free(b->depth);
         free(b->clean);
         free(b->color);
@@ -423,18 +437,43 @@ static int produce(aug_stream *s, rsd_store *st) {
         J.g = g;
         size_t out_n = (size_t)s->width * (size_t)s->height;
         for (int64_t b = 0; !stopping(s); b++) {
+                /* room in the ring, and with shared memory a slot the client has released */
+                int slot = -1;
                 uv_mutex_lock(&s->lock);
-                while (!s->stop && s->count >= s->lookahead)
+                for (;;) {
+                        if (!s->stop && s->count < s->lookahead && s->shm)
+                                for (int i = 0; i < s->n_slots && slot < 0; i++)
+                                        if (s->slot_state[i] == SLOT_FREE)
+                                                slot = i;
+                        if (s->stop || (s->count < s->lookahead && (!s->shm || slot >= 0)))
+                                break;
                         uv_cond_wait(&s->cond, &s->lock);
+                }
                 bool stop = s->stop;
+                if (!stop && slot >= 0)
+                        s->slot_state[slot] = SLOT_BUSY;
                 uv_mutex_unlock(&s->lock);
                 if (stop)
                         break;
                 uint64_t t0 = rsd_now_usec();
                 aug_batch *bt = calloc(1, sizeof(*bt));
-                if (!bt || !(bt->depth = malloc(s->batch * out_n * sizeof(float))) ||
-                    !(bt->clean = malloc(s->batch * out_n * sizeof(float))) || !(bt->color = malloc(s->batch * out_n * 3)) ||
-                    !(bt->valid = malloc(s->batch * out_n)) || !(bt->samples = cJSON_CreateArray())) {
+                if (bt && slot >= 0) {
+                        uint8_t *base = s->shm + (size_t)slot * s->slot_bytes;
+                        size_t np = (size_t)s->batch * out_n;
+                        bt->slot = slot;
+                        bt->depth = (float *)base;
+                        bt->clean = (float *)(base + np * 4);
+                        bt->color = base + np * 8;
+                        bt->valid = base + np * 11;
+                } else if (bt) {
+                        bt->slot = -1;
+                        bt->depth = malloc(s->batch * out_n * sizeof(float));
+                        bt->clean = malloc(s->batch * out_n * sizeof(float));
+                        bt->color = malloc(s->batch * out_n * 3);
+                        bt->valid = malloc(s->batch * out_n);
+                }
+                if (!bt || !bt->depth || !bt->clean || !bt->color || !bt->valid ||
+                    !(bt->samples = cJSON_CreateArray())) {
                         batch_free(bt);
                         k = fail(s, -ENOMEM, "out of memory");
                         goto out;
@@ -594,6 +633,10 @@ static void stream_free(aug_stream *s) {
                 batch_free(s->ring[(s->head + i) % s->lookahead]);
         uv_mutex_destroy(&s->lock);
         uv_cond_destroy(&s->cond);
+        if (s->shm)
+                munmap(s->shm, s->slot_bytes * (size_t)s->n_slots);
+        if (s->shm_fd >= 0)
+                close(s->shm_fd);
         free(s->ids);
         free(s->db_path);
         free(s);
@@ -618,6 +661,16 @@ static void batch_reply(aug_stream *s, aug_batch *b, rsd_reply *r) {
         cJSON_AddNumberToObject(r->result, "generate_s", b->generate_s);
         cJSON_AddItemToObject(r->result, "samples", b->samples);
         b->samples = NULL;
+        if (b->slot >= 0) {
+                /* the arrays are in the client's mapping already: say where */
+                cJSON_AddNumberToObject(r->result, "slot", b->slot);
+                uv_mutex_lock(&s->lock);
+                s->slot_state[b->slot] = SLOT_HELD;
+                uv_mutex_unlock(&s->lock);
+                batch_free(b);
+                s->delivered++;
+                return;
+        }
         if (b->files) {
                 int k = 0;
                 for (int i = 0; i < b->n_files; i++) {
@@ -823,7 +876,7 @@ static int scene_size(rsd_store *st, int64_t id, int *w, int *h) {
 
 int rsd_rpc_augment_open(rsd_daemon *d, rsd_client *c, const cJSON *params, rsd_reply *r) {
         rsd_augment *a = d->augment;
-        const char *gen, *label, *gt, *files;
+        const char *gen, *label, *gt, *files, *transport;
         int64_t batch, width, height, seed, rank, world, lookahead, per_scene, start;
         if (!a)
                 return rsd_rpc_no_jobs(d, r);
@@ -838,8 +891,19 @@ int rsd_rpc_augment_open(rsd_daemon *d, rsd_client *c, const cJSON *params, rsd_
             rsd_rpc_param_int(r, params, "lookahead", false, 4, 1, MAX_LOOKAHEAD, &lookahead) < 0 ||
             rsd_rpc_param_int(r, params, "per_scene", false, 0, 1, 1000000, &per_scene) < 0 ||
             rsd_rpc_param_int(r, params, "start", false, 0, 0, INT64_MAX, &start) < 0 ||
-            rsd_rpc_param_str(r, params, "files", 8, &files) < 0)
+            rsd_rpc_param_str(r, params, "files", 8, &files) < 0 ||
+            rsd_rpc_param_str(r, params, "transport", 8, &transport) < 0)
                 return r->error_code;
+        bool shm = transport && strcmp(transport, "shm") == 0;
+        if (transport && !shm && strcmp(transport, "socket"))
+                return rsd_reply_error(r, RSD_RPC_INVALID_PARAMS, "parameter \"transport\" must be socket or shm");
+        if (shm && files)
+                return rsd_reply_error(r, RSD_RPC_INVALID_PARAMS, "\"files\" go over the socket: leave out "
+                                       "\"transport\"");
+        if (shm && !rsd_client_output_idle(c))
+                return rsd_reply_error(r, RSD_RPC_INVALID_STATE, "the shared memory is handed over on an idle "
+                                       "connection: wait for the answers and events already on their way, then "
+                                       "open the stream");
         if (files && strcmp(files, "png") && strcmp(files, "npy"))
                 return rsd_reply_error(r, RSD_RPC_INVALID_PARAMS, "parameter \"files\" must be png or npy");
         if ((files || start) && !per_scene)
@@ -865,6 +929,7 @@ int rsd_rpc_augment_open(rsd_daemon *d, rsd_client *c, const cJSON *params, rsd_
                 return rsd_reply_error(r, RSD_RPC_INTERNAL_ERROR, "out of memory");
         s->a = a;
         s->client = c;
+        s->shm_fd = -1;
         s->batch = (int)batch;
         s->seed = (uint64_t)seed;
         s->rank = (int)rank;
@@ -992,6 +1057,22 @@ int rsd_rpc_augment_open(rsd_daemon *d, rsd_client *c, const cJSON *params, rsd_
                                     bytes / 1048576.0, MAX_BATCH_BYTES >> 20);
                 goto fail;
         }
+        if (shm) {
+                /* Sealed against resizing: the client maps it too, and a file shrunk under the
+                 * producer would kill the daemon with SIGBUS. The daemon only writes to it. */
+                s->n_slots = s->lookahead + 3;
+                s->slot_bytes = ((size_t)bytes + 4095) & ~(size_t)4095;
+                size_t total = s->slot_bytes * (size_t)s->n_slots;
+                s->shm_fd = memfd_create("rsd-augment", MFD_CLOEXEC | MFD_ALLOW_SEALING);
+                if (s->shm_fd < 0 || ftruncate(s->shm_fd, (off_t)total) < 0 ||
+                    fcntl(s->shm_fd, F_ADD_SEALS, F_SEAL_SHRINK | F_SEAL_GROW | F_SEAL_SEAL) < 0 ||
+                    (s->shm = mmap(NULL, total, PROT_READ | PROT_WRITE, MAP_SHARED, s->shm_fd, 0)) == MAP_FAILED) {
+                        s->shm = NULL;
+                        k = rsd_reply_error(r, RSD_RPC_INTERNAL_ERROR, "cannot make %.0f MiB of shared memory: %s",
+                                            total / 1048576.0, strerror(errno));
+                        goto fail;
+                }
+        }
         if (!(s->db_path = strdup(rsd_store_path(d->store)))) {
                 k = rsd_reply_error(r, RSD_RPC_INTERNAL_ERROR, "out of memory");
                 goto fail;
@@ -1027,6 +1108,16 @@ int rsd_rpc_augment_open(rsd_daemon *d, rsd_client *c, const cJSON *params, rsd_
                 return 0;
         }
         cJSON *arrays = cJSON_AddArrayToObject(r->result, "arrays");
+        cJSON *shm_o = NULL;
+        if (shm) {
+                shm_o = cJSON_AddObjectToObject(r->result, "shm");
+                cJSON_AddNumberToObject(shm_o, "slots", s->n_slots);
+                cJSON_AddNumberToObject(shm_o, "slot_bytes", (double)s->slot_bytes);
+                cJSON_AddNumberToObject(shm_o, "bytes", (double)(s->slot_bytes * (size_t)s->n_slots));
+                rsd_reply_pass_fd(r, s->shm_fd);
+        }
+        size_t np = (size_t)s->batch * (size_t)s->width * (size_t)s->height;
+        const size_t offsets[4] = {0, np * 4, np * 8, np * 11};
         const char *names[4] = {"depth", "clean", "color", "valid"}, *dtypes[4] = {"<f4", "<f4", "|u1", "|u1"};
         for (int i = 0; i < 4; i++) {
                 cJSON *o = cJSON_CreateObject();
@@ -1038,11 +1129,17 @@ int rsd_rpc_augment_open(rsd_daemon *d, rsd_client *c, const cJSON *params, rsd_
                 cJSON_AddItemToArray(sh, cJSON_CreateNumber(s->width));
                 if (i == 2)
                         cJSON_AddItemToArray(sh, cJSON_CreateNumber(3));
+                if (shm)
+                        cJSON_AddNumberToObject(o, "offset", (double)offsets[i]);
                 cJSON_AddItemToArray(arrays, o);
         }
         return 0;
 fail:
         cJSON_Delete(gj);
+        if (s->shm)
+                munmap(s->shm, s->slot_bytes * (size_t)s->n_slots);
+        if (s->shm_fd >= 0)
+                close(s->shm_fd);
         free(s->ids);
         free(s->db_path);
         uv_mutex_destroy(&s->lock);
@@ -1062,6 +1159,49 @@ static aug_stream *stream_param(rsd_daemon *d, rsd_client *c, const cJSON *param
         return s;
 }
 
+/* The client's credits: shared-memory slots it is done with (all checked before any is
+ * freed). A NULL list releases nothing. */
+static int slots_release(aug_stream *s, const cJSON *rel, rsd_reply *r) {
+        if (!rel)
+                return 0;
+        const cJSON *e;
+        bool ok = cJSON_IsArray(rel) && s->shm, seen[MAX_SLOTS] = {false};
+        uv_mutex_lock(&s->lock);
+        cJSON_ArrayForEach(e, rel) {
+                ok = ok && cJSON_IsNumber(e) && e->valuedouble >= 0 && e->valuedouble < s->n_slots &&
+                     e->valuedouble == (int)e->valuedouble && s->slot_state[(int)e->valuedouble] == SLOT_HELD &&
+                     !seen[(int)e->valuedouble];
+                if (ok)
+                        seen[(int)e->valuedouble] = true;
+        }
+        if (ok) {
+                cJSON_ArrayForEach(e, rel)
+                        s->slot_state[(int)e->valuedouble] = SLOT_FREE;
+                uv_cond_signal(&s->cond);
+        }
+        uv_mutex_unlock(&s->lock);
+        if (!ok)
+                return rsd_reply_error(r, RSD_RPC_INVALID_PARAMS, "parameter \"release\" must list slots of stream "
+                                       "%" PRId64 " this connection holds (%s)", s->id,
+                                       s->shm ? "delivered and not released yet" : "it has no shared memory");
+        return 0;
+}
+
+int rsd_rpc_augment_release(rsd_daemon *d, rsd_client *c, const cJSON *params, rsd_reply *r) {
+        aug_stream *s = stream_param(d, c, params, r);
+        if (!s)
+                return r->error_code;
+        const cJSON *rel = cJSON_GetObjectItemCaseSensitive(params, "release");
+        if (!rel)
+                return rsd_reply_error(r, RSD_RPC_INVALID_PARAMS, "missing parameter \"release\" (slot numbers)");
+        if (slots_release(s, rel, r) < 0)
+                return r->error_code;
+        r->result = cJSON_CreateObject();
+        cJSON_AddNumberToObject(r->result, "stream", (double)s->id);
+        cJSON_AddNumberToObject(r->result, "released", cJSON_GetArraySize(rel));
+        return 0;
+}
+
 int rsd_rpc_augment_next(rsd_daemon *d, rsd_client *c, const cJSON *params, rsd_reply *r) {
         aug_stream *s = stream_param(d, c, params, r);
         if (!s)
@@ -1070,6 +1210,8 @@ int rsd_rpc_augment_next(rsd_daemon *d, rsd_client *c, const cJSON *params, rsd_
         if (s->waiting)
                 return rsd_reply_error(r, RSD_RPC_INVALID_STATE, "an augment.next of stream %" PRId64 " is pending",
                                        id);
+        if (slots_release(s, cJSON_GetObjectItemCaseSensitive(params, "release"), r) < 0)
+                return r->error_code;
         if (s->ended) {
                 r->result = cJSON_CreateObject();
                 cJSON_AddNumberToObject(r->result, "stream", (double)id);

@@ -26,3 +26,4 @@ int rsd_augment_streams(rsd_augment *a);
 int rsd_rpc_augment_open(rsd_daemon *d, rsd_client *c, const cJSON *params, rsd_reply *r);
 int rsd_rpc_augment_next(rsd_daemon *d, rsd_client *c, const cJSON *params, rsd_reply *r);
 int rsd_rpc_augment_close(rsd_daemon *d, rsd_client *c, const cJSON *params, rsd_reply *r);
+int rsd_rpc_augment_release(rsd_daemon *d, rsd_client *c, const cJSON *params, rsd_reply *r);

@@ -17,7 +17,9 @@ augment_batches); the PyTorch dataset is in rsd.torch, which alone imports torch
 A Client is one connection and is not thread-safe: use one per thread (or per DataLoader
 worker; see rsd.torch).
 """
+import array
 import json
+import mmap
 import os
 import socket
 import time
@@ -127,6 +129,7 @@ class Client:
             self._sock.close()
             raise
         self._buf = bytearray()
+        self._fds = []       # descriptors that came with answers (SCM_RIGHTS), not yet taken
         self._next_id = 0
         self._pending = {}   # id -> [method, response or None] of requests sent, not yet returned
 
@@ -139,6 +142,9 @@ class Client:
         if self._sock:
             self._sock.close()
             self._sock = None
+        for fd in self._fds:
+            os.close(fd)
+        self._fds = []
         self._pending.clear()
         self._buf = bytearray()
 
@@ -154,10 +160,23 @@ class Client:
         return self._sock
 
     def _fill(self):
-        data = self._socket().recv(1 << 20)
+        # recvmsg, not recv: an answer may carry a descriptor (augment.open's shared memory),
+        # which comes with the read of its first byte
+        data, anc, _, _ = self._socket().recvmsg(1 << 20, socket.CMSG_SPACE(4 * array.array("i").itemsize))
+        for level, kind, payload in anc:
+            if level == socket.SOL_SOCKET and kind == socket.SCM_RIGHTS:
+                fds = array.array("i")
+                fds.frombytes(payload[:len(payload) - len(payload) % fds.itemsize])
+                self._fds.extend(fds)
         if not data:
             raise ConnectionError("rsdd closed the connection")
         self._buf += data
+
+    def take_fd(self):
+        """The oldest descriptor that came with an answer (the caller owns it)."""
+        if not self._fds:
+            raise ProtocolError("rsdd's answer came without the descriptor it should carry")
+        return self._fds.pop(0)
 
     def _read_line(self):
         while True:
@@ -327,7 +346,8 @@ AUGMENT_ARRAYS = ("depth", "clean", "color", "valid")
 
 
 def augment_batches(client_or_path, generator, scenes=None, label=None, batch=8, width=None,
-                    height=None, seed=1, rank=0, world=1, lookahead=4, gt=None, max_batches=None):
+                    height=None, seed=1, rank=0, world=1, lookahead=4, gt=None, max_batches=None,
+                    transport="socket"):
     """Batches of online augmentation: noisy depth that rsdd generates from the clean depth
     of processed scenes (augment.open, augment.next, augment.close in proto/PROTOCOL.md).
 
@@ -343,8 +363,12 @@ def augment_batches(client_or_path, generator, scenes=None, label=None, batch=8,
         samples  [{"index": g, "scene": id}]         per sample: its global index and scene
         stream   int                                 the daemon's stream id
 
-    The arrays are the received buffers themselves (read once from the socket, writable, not
-    reused): keep them as long as you like. The stream is closed when the generator ends,
+    With transport="socket" (the default) the arrays are the received buffers themselves
+    (read once from the socket, writable, not reused): keep them as long as you like. With
+    transport="shm" the daemon writes the batches into shared memory this process maps (a
+    sealed memfd passed once over the socket) and no array crosses the socket: the arrays are
+    views of a slot, valid until you ask for the next batch (the request releases the slot
+    to the daemon), so copy what you keep longer. The stream is closed when the generator ends,
     fails, or is closed or collected early (break, gen.close(), GeneratorExit): on a
     connection of its own by closing the connection, on a shared Client by augment.close.
 
@@ -365,6 +389,7 @@ def augment_batches(client_or_path, generator, scenes=None, label=None, batch=8,
         gt              "proxy" (default: the consolidation's proxy ground truth) or
                         "truth" (the simulator's clean depth, simulated scenes only)
         max_batches     stop after that many batches (default: never)
+        transport       "socket" or "shm" (see above)
 
     Sample g of batch b is g = (b * batch + j) * world + rank (j = 0 .. batch-1). One
     augment.next is kept outstanding while the consumer works on a batch, so the transfer
@@ -376,6 +401,10 @@ def augment_batches(client_or_path, generator, scenes=None, label=None, batch=8,
     """
     params = {"generator": generator, "batch": batch, "seed": seed, "rank": rank, "world": world,
               "lookahead": lookahead}
+    if transport not in ("socket", "shm"):
+        raise ValueError("transport must be socket or shm")
+    if transport == "shm":
+        params["transport"] = "shm"
     if scenes is not None:
         params["scenes"] = [int(s) for s in scenes]
     for k, v in (("label", label), ("width", width), ("height", height), ("gt", gt)):
@@ -386,27 +415,63 @@ def augment_batches(client_or_path, generator, scenes=None, label=None, batch=8,
     return _augment_batches(client_or_path, params, max_batches)
 
 
+def _slot_arrays(shm, opened, result):
+    """The batch's arrays as views of its shared-memory slot."""
+    np = _np()
+    base = result["slot"] * opened["shm"]["slot_bytes"]
+    n = len(result["samples"])      # a finite stream's last batch can be short
+    out = {}
+    for a in opened["arrays"]:
+        shape = [n] + list(a["shape"][1:])
+        count = 1
+        for d in shape:
+            count *= d
+        out[a["name"]] = np.frombuffer(shm, dtype=a["dtype"], count=count,
+                                       offset=base + a["offset"]).reshape(shape)
+    return out
+
+
 def _augment_batches(client_or_path, params, max_batches):
     own = not isinstance(client_or_path, Client)
     c = Client(client_or_path) if own else client_or_path
     stream = None
     rid = None
     try:
-        stream = c.call("augment.open", **params)["stream"]
+        opened = c.call("augment.open", **params)
+        stream = opened["stream"]
+        shm = None
+        if "shm" in opened:
+            fd = c.take_fd()
+            try:
+                shm = mmap.mmap(fd, opened["shm"]["bytes"])
+            finally:
+                os.close(fd)
         delivered = 0
+        held = None    # the slot of the batch last yielded: released by the request after it
 
         def more():
             return max_batches is None or delivered < max_batches
 
+        def next_params():
+            p = {"stream": stream}
+            if held is not None:
+                p["release"] = [held]
+            return p
+
         if more():
-            rid = c.send_request("augment.next", {"stream": stream})
+            rid = c.send_request("augment.next", next_params())
         while rid is not None:
             result, atts = c.wait_response(rid)
             rid = None
             delivered += 1
             if more():
-                rid = c.send_request("augment.next", {"stream": stream})
-            arrays = attachment_arrays(atts)
+                rid = c.send_request("augment.next", next_params())
+                held = None
+            if shm is not None:
+                held = result["slot"]
+                arrays = _slot_arrays(shm, opened, result)
+            else:
+                arrays = attachment_arrays(atts)
             missing = [n for n in AUGMENT_ARRAYS if n not in arrays]
             if missing:
                 raise ProtocolError("augment.next of stream %r came without %s (got %s)"

@@ -52,12 +52,13 @@ class AugmentDataset(torch.utils.data.IterableDataset):
     rsd.default_socket_path()) in place of client_or_path. `batch` is the daemon-side
     transfer unit (samples per augment.next), independent of the DataLoader's batch_size;
     max_batches limits the transfers per worker (None: endless). timeout is the
-    connection's per-read timeout in seconds.
+    connection's per-read timeout in seconds. transport="shm" takes the batches from shared
+    memory (one copy each, in this process, instead of the socket's two).
     """
 
     def __init__(self, socket_path=None, generator="naive", scenes=None, label=None, batch=8,
                  width=None, height=None, seed=1, rank=0, world=1, lookahead=4, gt=None,
-                 max_batches=None, timeout=60.0):
+                 max_batches=None, timeout=60.0, transport="socket"):
         super().__init__()
         if (width is None) != (height is None):
             raise ValueError("width and height go together")
@@ -75,6 +76,7 @@ class AugmentDataset(torch.utils.data.IterableDataset):
         self.gt = gt
         self.max_batches = max_batches
         self.timeout = timeout
+        self.transport = transport
 
     def shard(self):
         """(rank, world) of the stream this process or worker reads."""
@@ -89,9 +91,13 @@ class AugmentDataset(torch.utils.data.IterableDataset):
                                       batch=self.batch, width=self.width, height=self.height,
                                       seed=self.seed, rank=rank, world=world,
                                       lookahead=self.lookahead, gt=self.gt,
-                                      max_batches=self.max_batches)
+                                      max_batches=self.max_batches, transport=self.transport)
         try:
             for b in batches:
+                if self.transport == "shm":
+                    # a slot is the daemon's again once the next batch is asked for, which
+                    # can happen before a DataLoader has collated these items: own copies
+                    b = {k: (v.copy() if k in rsd.AUGMENT_ARRAYS else v) for k, v in b.items()}
                 # whole-batch conversions; the items are views of these tensors
                 depth = torch.from_numpy(b["depth"]).unsqueeze(1)
                 clean = torch.from_numpy(b["clean"]).unsqueeze(1)

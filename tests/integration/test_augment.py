@@ -381,6 +381,77 @@ class Augment(rsdtest.RsdTestCase):
         scene = c.call("scene.get", {"id": new[0]})
         self.assertEqual((scene["frames_stored"], scene["width"], scene["height"]), (7, W, H))
 
+    # -- (f) the shared-memory transport and its credits
+    def test_shared_memory(self):
+        d = self.daemon()
+        rc = self.rsd_client(d)
+        # the same batches as over the socket (copied: a slot's views last until the next batch)
+        for kw in [{}, {"width": 128, "height": 96}]:
+            shm = [{k: (v.copy() if k in rsd.AUGMENT_ARRAYS else v) for k, v in b.items()}
+                   for b in rsd.augment_batches(d.sock, "naive", batch=3, seed=8, max_batches=7, lookahead=2,
+                                                transport="shm", **kw)]
+            sock = list(rsd.augment_batches(d.sock, "naive", batch=3, seed=8, max_batches=7, **kw))
+            self.assertEqual(len(shm), 7)
+            for a, b in zip(shm, sock):
+                self.assertEqual(a["samples"], b["samples"])
+                for name, _, _ in ARRAYS:
+                    np.testing.assert_array_equal(a[name], b[name], "%s of batch %d %r" % (name, a["index"], kw))
+
+        # by hand: four slots at lookahead 1; a consumer that holds them all gets nothing more
+        # (the producer waits, the daemon serves on) until it gives one back
+        opened = rc.call("augment.open", generator="naive", batch=2, lookahead=1, transport="shm", seed=2)
+        stream, info = opened["stream"], opened["shm"]
+        self.assertEqual(info["slots"], 4)
+        self.assertGreaterEqual(info["slot_bytes"], 2 * H * W * 13 - 2 * H * W)
+        self.assertEqual([(a["name"], a["offset"]) for a in opened["arrays"]],
+                         [("depth", 0), ("clean", 2 * H * W * 4), ("color", 2 * H * W * 8),
+                          ("valid", 2 * H * W * 11)])
+        fd = rc.take_fd()
+        self.addCleanup(os.close, fd)
+        self.assertEqual(os.fstat(fd).st_size, info["bytes"])
+        with self.assertRaises(OSError, msg="the memory must be sealed against shrinking"):
+            os.ftruncate(fd, 0)
+        slots = [rc.call("augment.next", stream=stream)["slot"] for _ in range(4)]
+        self.assertEqual(sorted(slots), [0, 1, 2, 3])
+        rid = rc.send_request("augment.next", {"stream": stream})
+        with self.assertRaises(OSError):      # socket.timeout: no free slot, no batch
+            rc.wait_response(rid, timeout=1.0)
+        c = self.client(d)
+        self.assertEqual(c.call("daemon.status")["camera"]["state"], "attached")
+        self.assertEqual(rc.call("augment.release", stream=stream, release=[slots[1]]),
+                         {"stream": stream, "released": 1})
+        res, atts = rc.wait_response(rid)
+        self.assertEqual((res["slot"], res["index"], atts), (slots[1], 4, []))
+        # the batch in the slot is the stream's batch 4: the arrays match the socket's
+        import mmap
+        mm = mmap.mmap(fd, info["bytes"])
+        view = np.frombuffer(mm, dtype="<f4", count=2 * H * W, offset=res["slot"] * info["slot_bytes"])
+        ref = list(rsd.augment_batches(d.sock, "naive", batch=2, seed=2, max_batches=5))[4]
+        np.testing.assert_array_equal(view.reshape(2, H, W), ref["depth"])
+        del view
+        mm.close()
+        # release errors: a slot not held, twice, not a slot; a stream without shared memory
+        def fails(method, params, code, param=None):
+            with self.assertRaises(rsd.RpcError, msg="%s %r" % (method, params)) as e:
+                rc.call(method, **params)
+            self.assertEqual(e.exception.code, code, "%s %r: %s" % (method, params, e.exception))
+            if param:
+                self.assertIn(param, str(e.exception))
+        for bad in [[slots[1], slots[1]], [9], [-1], ["0"], 0]:
+            fails("augment.release", {"stream": stream, "release": bad}, INVALID_PARAMS, "release")
+        fails("augment.release", {"stream": stream}, INVALID_PARAMS, "release")
+        fails("augment.next", {"stream": stream, "release": [99]}, INVALID_PARAMS, "release")
+        plain = rc.call("augment.open", generator="naive", batch=1)["stream"]
+        fails("augment.release", {"stream": plain, "release": [0]}, INVALID_PARAMS, "release")
+        fails("augment.release", {"stream": 999, "release": [0]}, NOT_FOUND)
+        for bad, param in [({"transport": "tcp"}, "transport"),
+                           ({"transport": "shm", "files": "png", "per_scene": 1}, "files")]:
+            fails("augment.open", dict({"generator": "naive"}, **bad), INVALID_PARAMS, param)
+        # next with release in one request
+        rc.call("augment.release", stream=stream, release=[slots[0], slots[2], slots[3]])
+        r2 = rc.call("augment.next", stream=stream, release=[res["slot"]])
+        self.assertEqual(r2["index"], 5)
+
     def test_consumers_that_vanish(self):
         d = self.daemon()
         status = self.client(d)
