@@ -313,6 +313,118 @@ int verb_job_show(_unused_ int argc, char **argv) {
         return r;
 }
 
+/* ---- log ---- */
+
+/* "2026-12-22T03:22:14.123Z  info     message" */
+static void print_log_line(const cJSON *l) {
+        const char *t = json_str(l, "time"), *lv = json_str(l, "level"), *msg = json_str(l, "message");
+        char *e = str_escape(msg ? msg : "");
+        printf("%s  %-7s  %s\n", t ? t : "?", lv ? lv : "?", e ? e : "");
+        free(e);
+}
+
+/* Prints the lines after *seq; moves *seq on. */
+static int print_log_page(rpc_client *c, int64_t id, int64_t *seq, cJSON *all, const char **state) {
+        for (;;) {
+                cJSON *p = id_params(id);
+                if (!p)
+                        return oom();
+                cJSON_AddNumberToObject(p, "after", (double)*seq);
+                rpc_msg *m = NULL;
+                int r = rpc_call(c, "job.log", p, &m);
+                if (r != 0)
+                        return call_failed(c, r);
+                static char st[16];
+                snprintf(st, sizeof(st), "%s", json_str(m->result, "state") ? json_str(m->result, "state") : "");
+                *state = st;
+                const cJSON *lines = cJSON_GetObjectItemCaseSensitive(m->result, "lines"), *l;
+                int n = 0;
+                cJSON_ArrayForEach(l, lines) {
+                        int64_t q = json_int(l, "seq", 0);
+                        if (q <= *seq)
+                                continue;
+                        *seq = q;
+                        n++;
+                        if (all)
+                                cJSON_AddItemToArray(all, cJSON_Duplicate(l, true));
+                        else
+                                print_log_line(l);
+                }
+                rpc_msg_free(m);
+                if (n == 0)
+                        return EXIT_OK;
+        }
+}
+
+int verb_job_log(_unused_ int argc, char **argv) {
+        int64_t id;
+        int r = get_job_id("job log", argv[0], &id);
+        if (r)
+                return r;
+        if (arg_follow && arg_json)
+                return usage_error("job log", "--follow prints lines as they come; --json prints the log once");
+        rpc_client *c = NULL;
+        r = connect_daemon(&c, false);
+        if (r != EXIT_OK)
+                return r;
+        /* subscribed before the first page, so that no line falls between the two */
+        if (arg_follow && (r = subscribe_topic(c, "job")) != EXIT_OK) {
+                rpc_client_free(c);
+                return r;
+        }
+        int64_t seq = 0;
+        const char *state = "";
+        cJSON *all = arg_json ? cJSON_CreateArray() : NULL;
+        r = print_log_page(c, id, &seq, all, &state);
+        if (r == EXIT_OK && all) {
+                cJSON *o = cJSON_CreateObject();
+                cJSON_AddNumberToObject(o, "job_id", (double)id);
+                cJSON_AddStringToObject(o, "state", state);
+                cJSON_AddItemToObject(o, "lines", all);
+                all = NULL;
+                print_json(o);
+                cJSON_Delete(o);
+        }
+        cJSON_Delete(all);
+        bool over = ended(state);
+        if (r != EXIT_OK || !arg_follow || over) {
+                rpc_client_free(c);
+                return r != EXIT_OK ? r : arg_follow && strcmp(state, "done") != 0 ? EXIT_DAEMON : EXIT_OK;
+        }
+        fflush(stdout);
+        static const int sigs[] = { SIGINT, SIGTERM };
+        trap_signals(c, sigs, RSD_ARRAY_SIZE(sigs));
+        while (!over) {
+                rpc_msg *m = NULL;
+                int k = rpc_next_notification(c, true, &m);
+                if (got_signal)
+                        break;
+                if (k == -EINTR)
+                        continue;
+                if (k < 0) {
+                        fprintf(stderr, "rsdctl: %s while following job %" PRId64 "\n", c->errmsg, id);
+                        rpc_client_free(c);
+                        return EXIT_CONNECT;
+                }
+                if (m->method && json_int(m->params, "job_id", -1) == id) {
+                        if (strcmp(m->method, "job.log") == 0 && json_int(m->params, "seq", 0) > seq) {
+                                seq = json_int(m->params, "seq", 0);
+                                print_log_line(m->params);
+                                fflush(stdout);
+                        } else if (strcmp(m->method, "job.state") == 0 && ended(json_str(m->params, "state"))) {
+                                over = true;
+                        }
+                }
+                rpc_msg_free(m);
+        }
+        if (over)       /* lines stored just before the end that no event brought */
+                r = print_log_page(c, id, &seq, NULL, &state);
+        rpc_client_free(c);
+        if (got_signal)
+                die_by_signal(last_signal);
+        return r != EXIT_OK ? r : strcmp(state, "done") == 0 ? EXIT_OK : EXIT_DAEMON;
+}
+
 /* ---- cancel ---- */
 
 int verb_job_cancel(_unused_ int argc, char **argv) {

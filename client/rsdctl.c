@@ -52,6 +52,7 @@ int64_t arg_size = -1, arg_epochs = -1, arg_patience = -1, arg_batch = -1, arg_s
 const char *arg_kind = NULL, *arg_name = NULL, *arg_config = NULL;
 const char *arg_generator = NULL, *arg_out = NULL, *arg_files_format = NULL;
 int64_t arg_per_scene = -1;
+bool arg_follow = false;
 
 static const char *arg_socket = NULL;
 static bool arg_help = false, arg_version = false, arg_list_commands = false, arg_list_options = false;
@@ -345,6 +346,7 @@ enum {
         ARG_PER_SCENE,
         ARG_OUT,
         ARG_FILES_FORMAT,
+        ARG_FOLLOW,
 };
 
 typedef struct option_def {
@@ -431,6 +433,11 @@ static const option_def export_options[] = {
 static const option_def job_list_options[] = {
         { "state", 0, required_argument, ARG_JOB_STATE, "STATE",
           "Only jobs in STATE: queued, running, done,\nfailed or cancelled" },
+};
+
+static const option_def job_log_options[] = {
+        { "follow", 'f', no_argument, ARG_FOLLOW, NULL,
+          "Print lines as the job writes them, until it\nends; exit 0 if it is done, 1 otherwise" },
 };
 
 static const option_def model_create_options[] = {
@@ -887,6 +894,17 @@ static const verb verbs[] = {
                         "show' does. Exits with status 0 when the job is done, 1 when it failed or was\n"
                         "cancelled. Ctrl-C stops waiting and leaves the job running ('rsdctl job cancel\n"
                         "ID' stops it).\n",
+        },
+        {
+                .name = "job log", .run = verb_job_log, .min_args = 1, .max_args = 1,
+                .args = "ID",
+                .summary = "Show what a job said while it ran",
+                .description =
+                        "Prints the log of job ID, oldest first: when it started and with what parameters,\n"
+                        "each new stage it went through (a training's epochs with their losses), warnings,\n"
+                        "restarts after rsdd stopped, and how it ended. Times are UTC. The log is kept in\n"
+                        "the database with the job. With --follow, waits for new lines until the job ends.\n",
+                OPTIONS(job_log_options),
         },
         {
                 .name = "job cancel", .run = verb_job_cancel, .min_args = 1, .max_args = 1,
@@ -1371,6 +1389,9 @@ static int handle_option(int c, const char *vn) {
         case ARG_OUT:
                 arg_out = optarg;
                 return 0;
+        case ARG_FOLLOW:
+                arg_follow = true;
+                return 0;
         case ARG_FILES_FORMAT:
                 if (strcmp(optarg, "png") && strcmp(optarg, "npy"))
                         return usage_error(vn, "invalid --format '%s' (expected png or npy)", optarg);
@@ -1804,6 +1825,10 @@ static void print_event(const rpc_msg *m) {
                 snprintf(line, sizeof(line), "job %" PRId64 " (%s): %s%s%s%s", json_int(p, "job_id", -1),
                          kind ? kind : "?", fmt_percent(prog, 0, b, sizeof(b)), sc, stage ? ", " : "",
                          stage ? stage : "");
+        } else if (strcmp(m->method, "job.log") == 0) {
+                const char *kind = json_str(p, "kind"), *lv = json_str(p, "level"), *msg = json_str(p, "message");
+                snprintf(line, sizeof(line), "job %" PRId64 " (%s) %s: %s", json_int(p, "job_id", -1), kind ? kind : "?",
+                         lv ? lv : "?", msg ? msg : "");
         } else if (strcmp(m->method, "job.state") == 0) {
                 const char *kind = json_str(p, "kind"), *st = json_str(p, "state"), *err = json_str(p, "error");
                 const cJSON *res = cJSON_GetObjectItemCaseSensitive(p, "result");

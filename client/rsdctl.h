@@ -56,6 +56,7 @@ extern const char *arg_kind, *arg_name, *arg_config;
 extern int64_t arg_samples, arg_max_pixels;    /* model; -1: not given */
 extern const char *arg_generator, *arg_out, *arg_files_format; /* augment run */
 extern int64_t arg_per_scene;                  /* augment run; -1: not given */
+extern bool arg_follow;                        /* job log */
 
 /* Connects to the daemon, or prints why not (naming the socket, suggesting how to start
  * rsdd) and returns the exit status: EXIT_CONNECT, or EXIT_USAGE for "status". */
@@ -141,6 +142,7 @@ int verb_job_list(int argc, char **argv);
 int verb_job_show(int argc, char **argv);
 int verb_job_cancel(int argc, char **argv);
 int verb_job_wait(int argc, char **argv);
+int verb_job_log(int argc, char **argv);
 
 /* Shows a scene (scene.get result) as "key: value" lines, its consolidation (when
  * processed) as a section of its own; the per-frame records only as a count. */

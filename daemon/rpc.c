@@ -956,6 +956,18 @@ static int m_job_get(rsd_daemon *d, rsd_client *c, const cJSON *params, rsd_repl
         return k < 0 ? rsd_rpc_storage_error(d, r, k, "cannot read the job") : 0;
 }
 
+static int m_job_log(rsd_daemon *d, rsd_client *c, const cJSON *params, rsd_reply *r) {
+        int64_t id, after, limit;
+        if (rsd_rpc_param_int(r, params, "id", true, 0, 1, INT64_C(1) << 53, &id) < 0 ||
+            rsd_rpc_param_int(r, params, "after", false, 0, 0, INT64_C(1) << 53, &after) < 0 ||
+            rsd_rpc_param_int(r, params, "limit", false, 1000, 1, 10000, &limit) < 0 || rsd_rpc_no_jobs(d, r) < 0)
+                return r->error_code;
+        int k = rsd_jobs_log_json(d->jobs, id, after, (int)limit, &r->result);
+        if (k == -ENOENT)
+                return rsd_reply_error(r, RSD_RPC_NOT_FOUND, "no job %lld", (long long)id);
+        return k < 0 ? rsd_rpc_storage_error(d, r, k, "cannot read the job's log") : 0;
+}
+
 static int m_job_cancel(rsd_daemon *d, rsd_client *c, const cJSON *params, rsd_reply *r) {
         int64_t id;
         if (rsd_rpc_param_int(r, params, "id", true, 0, 1, INT64_C(1) << 53, &id) < 0 || rsd_rpc_no_jobs(d, r) < 0)
@@ -990,6 +1002,7 @@ static const rsd_method methods[] = {
         {"scene.render",     m_scene_render,     {"id", "index"}},
         {"job.list",         m_job_list,         {"state", "limit"}},
         {"job.get",          m_job_get,          {"id"}},
+        {"job.log",          m_job_log,          {"id", "after", "limit"}},
         {"job.cancel",       m_job_cancel,       {"id"}},
         {"events.subscribe", m_events_subscribe, {"topics"}},
         {"model.effects",    rsd_rpc_model_effects, {"camera"}},

@@ -64,6 +64,8 @@ struct rsd_job_ctx {
         char error[1024];
         uint64_t last_progress, last_progress_db;
         char kind[32];
+        int64_t log_seq;                /* the last line's */
+        char log_stage[160];            /* the stage last logged, digits dropped */
 };
 
 static void now_iso(char *buf, size_t n) {
@@ -240,6 +242,122 @@ int rsd_jobs_list_json(rsd_jobs *j, const char *state, int limit, cJSON **ret) {
         return 0;
 }
 
+/* ---- the log ---- */
+
+static const char *const log_levels[] = {"info", "warning", "error"};
+
+static void log_line(rsd_job_ctx *c, int level, const char *msg) {
+        if (level < 0 || level > RSD_JOB_LOG_ERROR)
+                level = RSD_JOB_LOG_INFO;
+        char at[40];
+        now_iso(at, sizeof(at));
+        int64_t seq = ++c->log_seq;
+        sqlite3_stmt *st;
+        if (sqlite3_prepare_v2(rsd_store_db(c->w->store), "INSERT INTO job_log (job_id, seq, at, level, message) "
+                               "VALUES (?1, ?2, ?3, ?4, ?5)", -1, &st, NULL) == SQLITE_OK) {
+                sqlite3_bind_int64(st, 1, c->id);
+                sqlite3_bind_int64(st, 2, seq);
+                sqlite3_bind_text(st, 3, at, -1, SQLITE_TRANSIENT);
+                sqlite3_bind_text(st, 4, log_levels[level], -1, SQLITE_STATIC);
+                sqlite3_bind_text(st, 5, msg, -1, SQLITE_TRANSIENT);
+                if (sqlite3_step(st) != SQLITE_DONE)    /* a full disk loses the line, not the job */
+                        log_debug("job %lld: cannot store a log line: %s", (long long)c->id,
+                                  sqlite3_errmsg(rsd_store_db(c->w->store)));
+                sqlite3_finalize(st);
+        }
+        cJSON *p = cJSON_CreateObject();
+        cJSON_AddNumberToObject(p, "job_id", (double)c->id);
+        cJSON_AddStringToObject(p, "kind", c->kind);
+        cJSON_AddNumberToObject(p, "seq", (double)seq);
+        cJSON_AddStringToObject(p, "time", at);
+        cJSON_AddStringToObject(p, "level", log_levels[level]);
+        cJSON_AddStringToObject(p, "message", msg);
+        push_event(c->j, RSD_TOPIC_JOB, "job.log", p);
+}
+
+void rsd_job_log(rsd_job_ctx *c, int level, const char *fmt, ...) {
+        char msg[1024];
+        va_list ap;
+        va_start(ap, fmt);
+        vsnprintf(msg, sizeof(msg), fmt, ap);
+        va_end(ap);
+        log_line(c, level, msg);
+}
+
+/* A progress stage goes to the log when it is a new kind of stage (its words change, not
+ * only its numbers: "reading" is logged once, not at every frame), or when forced. */
+static void log_stage(rsd_job_ctx *c, const char *stage, bool force) {
+        if (!stage || !*stage || strcmp(stage, "done") == 0)    /* the end is the scheduler's line */
+                return;
+        char key[sizeof(c->log_stage)];
+        size_t n = 0;
+        for (const char *p = stage; *p && n + 1 < sizeof(key); p++)
+                if (!(*p >= '0' && *p <= '9') && *p != '.')
+                        key[n++] = *p;
+        key[n] = 0;
+        if (!force && strcmp(key, c->log_stage) == 0)
+                return;
+        snprintf(c->log_stage, sizeof(c->log_stage), "%s", key);
+        log_line(c, RSD_JOB_LOG_INFO, stage);
+}
+
+static int64_t log_last_seq(rsd_store *s, int64_t id) {
+        sqlite3_stmt *st;
+        int64_t seq = 0;
+        if (sqlite3_prepare_v2(rsd_store_db(s), "SELECT COALESCE(MAX(seq), 0) FROM job_log WHERE job_id = ?1", -1, &st,
+                               NULL) == SQLITE_OK) {
+                sqlite3_bind_int64(st, 1, id);
+                if (sqlite3_step(st) == SQLITE_ROW)
+                        seq = sqlite3_column_int64(st, 0);
+                sqlite3_finalize(st);
+        }
+        return seq;
+}
+
+int rsd_jobs_log_json(rsd_jobs *j, int64_t id, int64_t after, int limit, cJSON **ret) {
+        rsd_store *s = j->d->store;
+        sqlite3_stmt *st;
+        int rc = sqlite3_prepare_v2(rsd_store_db(s), "SELECT kind, state FROM jobs WHERE id = ?1", -1, &st, NULL);
+        if (rc != SQLITE_OK)
+                return rsd_store_fail(s, rc);
+        sqlite3_bind_int64(st, 1, id);
+        rc = sqlite3_step(st);
+        if (rc != SQLITE_ROW) {
+                sqlite3_finalize(st);
+                return rc == SQLITE_DONE ? -ENOENT : rsd_store_fail(s, rc);
+        }
+        cJSON *o = cJSON_CreateObject();
+        cJSON_AddNumberToObject(o, "job_id", (double)id);
+        cJSON_AddStringToObject(o, "kind", (const char *)sqlite3_column_text(st, 0));
+        cJSON_AddStringToObject(o, "state", (const char *)sqlite3_column_text(st, 1));
+        sqlite3_finalize(st);
+        rc = sqlite3_prepare_v2(rsd_store_db(s), "SELECT seq, at, level, message FROM job_log WHERE job_id = ?1 AND "
+                                "seq > ?2 ORDER BY seq LIMIT ?3", -1, &st, NULL);
+        if (rc != SQLITE_OK) {
+                cJSON_Delete(o);
+                return rsd_store_fail(s, rc);
+        }
+        sqlite3_bind_int64(st, 1, id);
+        sqlite3_bind_int64(st, 2, after);
+        sqlite3_bind_int(st, 3, limit);
+        cJSON *lines = cJSON_AddArrayToObject(o, "lines");
+        while ((rc = sqlite3_step(st)) == SQLITE_ROW) {
+                cJSON *l = cJSON_CreateObject();
+                cJSON_AddNumberToObject(l, "seq", (double)sqlite3_column_int64(st, 0));
+                cJSON_AddStringToObject(l, "time", (const char *)sqlite3_column_text(st, 1));
+                cJSON_AddStringToObject(l, "level", (const char *)sqlite3_column_text(st, 2));
+                cJSON_AddStringToObject(l, "message", (const char *)sqlite3_column_text(st, 3));
+                cJSON_AddItemToArray(lines, l);
+        }
+        sqlite3_finalize(st);
+        if (rc != SQLITE_DONE) {
+                cJSON_Delete(o);
+                return rsd_store_fail(s, rc);
+        }
+        *ret = o;
+        return 0;
+}
+
 /* ---- for run functions ---- */
 
 rsd_store *rsd_job_store(rsd_job_ctx *c) { return c->w->store; }
@@ -267,6 +385,7 @@ void rsd_job_progress_detail(rsd_job_ctx *c, double fraction, const char *stage,
                 return;
         }
         c->last_progress = now;
+        log_stage(c, stage, force);
         if (force || now - c->last_progress_db >= PROGRESS_DB_INTERVAL_USEC) {
                 c->last_progress_db = now;
                 save_progress(c->w->store, c->id, fraction, stage);
@@ -360,6 +479,15 @@ static void run_one(worker_slot *w, int64_t id) {
         set_state(s, id, "running", NULL, NULL, true, false);
         push_event(j, RSD_TOPIC_JOB, "job.state", state_event(id, c.kind, "running", NULL, NULL));
         log_info("job %lld (%s): running", (long long)id, c.kind);
+        c.log_seq = log_last_seq(s, id);
+        if (c.log_seq == 0) {
+                char *ps = c.params ? cJSON_PrintUnformatted(c.params) : NULL;
+                rsd_job_log(&c, RSD_JOB_LOG_INFO, "started: %s %s", c.kind, ps ? ps : "{}");
+                free(ps);
+        } else {
+                rsd_job_log(&c, RSD_JOB_LOG_INFO, "running again after rsdd restarted%s",
+                            kind->resumable ? " (resumes from its checkpoint)" : "");
+        }
 
         int r = kind->run(&c);
 
@@ -374,6 +502,8 @@ static void run_one(worker_slot *w, int64_t id) {
                 /* it checkpointed: the next rsdd runs it on from there */
                 set_state(s, id, "queued", NULL, NULL, false, false);
                 save_progress(s, id, 0, "interrupted by a stop; resumes from its checkpoint");
+                rsd_job_log(&c, RSD_JOB_LOG_WARNING, "interrupted: rsdd is stopping; the job resumes from its "
+                            "checkpoint at the next start");
                 log_info("job %lld (%s): interrupted by the stop, resumes at the next start", (long long)id, c.kind);
                 push_event(j, RSD_TOPIC_JOB, "job.state", state_event(id, c.kind, "queued", NULL, NULL));
                 cJSON_Delete(c.result);
@@ -389,6 +519,11 @@ static void run_one(worker_slot *w, int64_t id) {
                 else if (!c.error[0])
                         snprintf(c.error, sizeof(c.error), "%s", strerror(-r));
         }
+        if (r == 0)
+                rsd_job_log(&c, RSD_JOB_LOG_INFO, "done");
+        else
+                rsd_job_log(&c, cancelled && !stopping ? RSD_JOB_LOG_WARNING : RSD_JOB_LOG_ERROR, "%s: %s", state,
+                            c.error);
         int k = set_state(s, id, state, r == 0 ? NULL : c.error, c.result, false, true);
         if (k < 0)
                 log_error("job %lld: cannot record its end (%s): %s", (long long)id, state, rsd_store_errmsg(s));

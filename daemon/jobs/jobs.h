@@ -76,5 +76,12 @@ void rsd_job_progress_detail(rsd_job_ctx *c, double fraction, const char *stage,
 bool rsd_job_recording(rsd_job_ctx *c);
 int rsd_job_fail(rsd_job_ctx *c, int err, const char *fmt, ...) __attribute__((format(printf, 3, 4)));
 void rsd_job_set_result(rsd_job_ctx *c, cJSON *result);   /* takes it */
+/* One line of the job's log (job_log table, rsdctl job log), sent as a job.log notification
+ * too. The scheduler logs the start, resumptions, new stages and the end itself. */
+enum { RSD_JOB_LOG_INFO, RSD_JOB_LOG_WARNING, RSD_JOB_LOG_ERROR };
+void rsd_job_log(rsd_job_ctx *c, int level, const char *fmt, ...) __attribute__((format(printf, 3, 4)));
+/* Lines after seq `after`, at most limit, as {job_id, lines:[{seq,time,level,message}]}
+ * (loop thread); -ENOENT no such job. */
+int rsd_jobs_log_json(rsd_jobs *j, int64_t id, int64_t after, int limit, cJSON **ret);
 /* Queues a notification for the loop to send (e.g. scene.state); takes params. */
 void rsd_job_emit(rsd_job_ctx *c, unsigned topic, const char *method, cJSON *params);

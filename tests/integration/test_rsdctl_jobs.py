@@ -416,6 +416,56 @@ class Jobs(RsdTestCase):
             res = self.ctl(*args)
             self.assertEqual(res.rc, 3, repr(res))
 
+    def test_job_log(self):
+        jobs = self.c.call("job.list")["jobs"]
+        jid = [j for j in jobs if j["kind"] == "process" and j["state"] == "done"][0]["id"]
+        # the log: its start with the parameters, its stages, its end; oldest first
+        res = self.assertCtl(self.ctl("job", "log", jid))
+        lines = res.stdout.splitlines()
+        self.assertRegex(lines[0], r"^\d{4}-\d\d-\d\dT\d\d:\d\d:\d\d\.\d{3}Z  info     started: process ", res.stdout)
+        self.assertTrue(lines[-1].endswith("info     done"), res.stdout)
+        self.assertTrue(any("decoding" in l for l in lines), res.stdout)
+        self.assertEqual(sum(l.endswith(" done") for l in lines), 1, "one end line: %s" % res.stdout)
+        res = self.assertCtl(self.ctl("job", "log", jid, json_out=True))
+        self.assertEqual((res.json["job_id"], res.json["state"]), (jid, "done"))
+        seqs = [l["seq"] for l in res.json["lines"]]
+        self.assertEqual(seqs, list(range(1, len(lines) + 1)))
+        self.assertEqual([l["message"] for l in res.json["lines"]], [l.split("  ", 2)[2].strip() for l in lines])
+        # job.log pages by seq
+        page = self.c.call("job.log", {"id": jid, "after": 1, "limit": 1})
+        self.assertEqual([l["seq"] for l in page["lines"]], [2])
+        self.assertEqual(self.c.call("job.log", {"id": jid, "after": seqs[-1]})["lines"], [])
+        # a job that fails says why, at level error; --follow of an ended job prints and exits 1
+        bad = os.path.join(self.daemon.dir, "not-a-recording")
+        os.makedirs(bad, exist_ok=True)
+        res = self.ctl("scene", "import", bad, "--format", "export", json_out=True)
+        self.assertEqual(res.rc, 1, repr(res))
+        fid = res.json["job_id"]
+        res = self.ctl("job", "log", fid, "--follow")
+        self.assertEqual(res.rc, 1, repr(res))
+        self.assertRegex(res.stdout.splitlines()[-1], r"  error    failed: ", res.stdout)
+        # a running job followed: its lines as they come, exit 0 when it is done; the same
+        # lines arrive as job.log notifications
+        ev = self.client(self.daemon)
+        ev.call("events.subscribe", {"topics": ["job"]})
+        started = self.assertCtl(self.ctl("scene", "process", self.sid, "--no-wait", json_out=True))
+        nid = started.json["job_id"]
+        res = self.assertCtl(self.ctl("job", "log", nid, "--follow"))
+        self.assertTrue(res.stdout.splitlines()[-1].endswith("info     done"), res.stdout)
+        got = ev.collect_until(lambda m: m.get("method") == "job.state" and m["params"]["job_id"] == nid
+                               and m["params"]["state"] == "done", 60)
+        logs = [m["params"] for m in got if m.get("method") == "job.log" and m["params"]["job_id"] == nid]
+        self.assertEqual([l["message"] for l in logs],
+                         [l["message"] for l in self.c.call("job.log", {"id": nid})["lines"]])
+        self.assertEqual(set(logs[0]) >= {"job_id", "kind", "seq", "time", "level", "message"}, True, logs[0])
+        # errors
+        for args, rc in ((["job", "log", 987654], 1), (["job", "log"], 3), (["job", "log", "x"], 3),
+                         (["job", "log", jid, "--follow", "--json"], 3)):
+            res = self.ctl(*args)
+            self.assertEqual(res.rc, rc, repr(res))
+        self.assertCallFails(self.c, "job.log", {"id": jid, "after": -1}, rsdtest.INVALID_PARAMS, "after")
+        self.assertCallFails(self.c, "job.log", {"id": 987654}, rsdtest.NOT_FOUND)
+
     def test_no_wait_and_job_wait(self):
         res = self.assertCtl(self.ctl("scene", "process", self.sid, "--no-wait"))
         jid = int(res.stdout.strip())

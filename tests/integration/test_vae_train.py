@@ -230,8 +230,11 @@ class VaeTrain(rsdtest.RsdTestCase):
         # the mechanism: the job said it paused for the recording (it waits between batches)
         stages = [m["params"]["stage"] for m in c.collect_until(
             lambda m: m.get("method") == "job.progress" and m["params"]["job_id"] == job
-            and "paused" in m["params"]["stage"], 10)]
+            and "paused" in m["params"]["stage"], 10) if m.get("method") == "job.progress"]
         self.assertIn("paused while a recording runs", stages)
+        # and its log says so
+        self.assertIn("paused while a recording runs",
+                      [l["message"] for l in c.call("job.log", {"id": job})["lines"]])
         # the outcome; under the sanitizers the recorder alone is several times slower and
         # drops frames whenever the machine is busy, training or not (no other test asks 0 there)
         if os.environ.get("RSD_SANITIZED") != "1":
