@@ -452,6 +452,48 @@ class Augment(rsdtest.RsdTestCase):
         r2 = rc.call("augment.next", stream=stream, release=[res["slot"]])
         self.assertEqual(r2["index"], 5)
 
+    # -- (g) the production case: a training script pulls batches while the daemon records
+    # a scene and trains a VAE; the recording keeps every frame, the batches are right
+    def test_augment_while_recording_and_training(self):
+        d = self.daemon()
+        c = self.client(d)
+        c.call("events.subscribe", {"topics": ["job"]})
+        job = c.call("train.start", {"kind": "vae", "scenes": self.ids, "size": 32, "epochs": 1000, "name": "bg",
+                                     "config": {"enc": [4, 8, 8, 16, 16], "up": [16, 8, 8], "head": 4,
+                                                "z_dim": 8}})["job_id"]
+        c.collect_until(lambda m: m.get("method") == "job.progress" and m["params"]["job_id"] == job
+                        and m["params"].get("batch", 0) >= 1, 120)
+        rc = self.rsd_client(d)
+        gts = {sid: rc.call_arrays("scene.gt", id=sid)[1] for sid in self.ids}
+        result = {}
+
+        def consume():
+            n = 0
+            for b in rsd.augment_batches(d.sock, "naive", batch=4, seed=11, transport="shm"):
+                self.check_batch(b, 4, H, W, gts if n == 0 else None,
+                                 ctx="(batch %d, during a recording)" % b["index"])
+                n += 1
+                if result.get("stop"):
+                    break
+            result["batches"] = n
+
+        import threading
+        t = threading.Thread(target=consume)
+        t.start()
+        try:
+            sid, state, _, _ = self.record(d, frames=90, label="during")
+        finally:
+            result["stop"] = True
+            t.join(60)
+        self.assertFalse(t.is_alive())
+        self.assertGreater(result.get("batches", 0), 2, "the consumer got too few batches: %r" % result)
+        scene = c.call("scene.get", {"id": sid})
+        self.assertEqual((scene["state"], scene["frames_stored"]), ("complete", 90), scene)
+        if os.environ.get("RSD_SANITIZED") != "1":   # the sanitized recorder drops on a busy machine anyway
+            self.assertEqual(scene["frames_dropped"], 0, scene)
+        self.assertEqual(c.call("job.get", {"id": job})["state"], "running")
+        c.call("job.cancel", {"id": job})
+
     def test_consumers_that_vanish(self):
         d = self.daemon()
         status = self.client(d)
