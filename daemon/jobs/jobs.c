@@ -38,6 +38,18 @@ typedef struct worker_slot {
         bool cancel;
 } worker_slot;
 
+#define MAX_EXTERNAL 4
+
+typedef struct external_job {
+        int64_t id;
+        char kind[32];
+        void (*cancel)(void *user);
+        void *user;
+        int64_t log_seq;
+        char log_stage[160];
+        uint64_t last_db;
+} external_job;
+
 struct rsd_jobs {
         rsd_daemon *d;
         const rsd_job_kind *kinds;
@@ -53,6 +65,9 @@ struct rsd_jobs {
         queued_job *queue;
         int qlen, qcap;
         job_event *ev_head, *ev_tail;
+        /* loop thread: jobs the loop runs itself (recordings) */
+        external_job ext[MAX_EXTERNAL];
+        int n_ext;
 };
 
 struct rsd_job_ctx {
@@ -246,33 +261,38 @@ int rsd_jobs_list_json(rsd_jobs *j, const char *state, int limit, cJSON **ret) {
 
 static const char *const log_levels[] = {"info", "warning", "error"};
 
-static void log_line(rsd_job_ctx *c, int level, const char *msg) {
+/* A line of job id's log in store s; *seq is the job's last line number. */
+static void log_line_to(rsd_jobs *j, rsd_store *s, int64_t id, const char *kind, int64_t *seq, int level,
+                        const char *msg) {
         if (level < 0 || level > RSD_JOB_LOG_ERROR)
                 level = RSD_JOB_LOG_INFO;
         char at[40];
         now_iso(at, sizeof(at));
-        int64_t seq = ++c->log_seq;
+        int64_t n = ++*seq;
         sqlite3_stmt *st;
-        if (sqlite3_prepare_v2(rsd_store_db(c->w->store), "INSERT INTO job_log (job_id, seq, at, level, message) "
+        if (sqlite3_prepare_v2(rsd_store_db(s), "INSERT INTO job_log (job_id, seq, at, level, message) "
                                "VALUES (?1, ?2, ?3, ?4, ?5)", -1, &st, NULL) == SQLITE_OK) {
-                sqlite3_bind_int64(st, 1, c->id);
-                sqlite3_bind_int64(st, 2, seq);
+                sqlite3_bind_int64(st, 1, id);
+                sqlite3_bind_int64(st, 2, n);
                 sqlite3_bind_text(st, 3, at, -1, SQLITE_TRANSIENT);
                 sqlite3_bind_text(st, 4, log_levels[level], -1, SQLITE_STATIC);
                 sqlite3_bind_text(st, 5, msg, -1, SQLITE_TRANSIENT);
                 if (sqlite3_step(st) != SQLITE_DONE)    /* a full disk loses the line, not the job */
-                        log_debug("job %lld: cannot store a log line: %s", (long long)c->id,
-                                  sqlite3_errmsg(rsd_store_db(c->w->store)));
+                        log_debug("job %lld: cannot store a log line: %s", (long long)id, sqlite3_errmsg(rsd_store_db(s)));
                 sqlite3_finalize(st);
         }
         cJSON *p = cJSON_CreateObject();
-        cJSON_AddNumberToObject(p, "job_id", (double)c->id);
-        cJSON_AddStringToObject(p, "kind", c->kind);
-        cJSON_AddNumberToObject(p, "seq", (double)seq);
+        cJSON_AddNumberToObject(p, "job_id", (double)id);
+        cJSON_AddStringToObject(p, "kind", kind);
+        cJSON_AddNumberToObject(p, "seq", (double)n);
         cJSON_AddStringToObject(p, "time", at);
         cJSON_AddStringToObject(p, "level", log_levels[level]);
         cJSON_AddStringToObject(p, "message", msg);
-        push_event(c->j, RSD_TOPIC_JOB, "job.log", p);
+        push_event(j, RSD_TOPIC_JOB, "job.log", p);
+}
+
+static void log_line(rsd_job_ctx *c, int level, const char *msg) {
+        log_line_to(c->j, c->w->store, c->id, c->kind, &c->log_seq, level, msg);
 }
 
 void rsd_job_log(rsd_job_ctx *c, int level, const char *fmt, ...) {
@@ -285,20 +305,26 @@ void rsd_job_log(rsd_job_ctx *c, int level, const char *fmt, ...) {
 }
 
 /* A progress stage goes to the log when it is a new kind of stage (its words change, not
- * only its numbers: "reading" is logged once, not at every frame), or when forced. */
-static void log_stage(rsd_job_ctx *c, const char *stage, bool force) {
+ * only its numbers: "reading" is logged once, not at every frame), or when forced. last
+ * holds the previous one's key. */
+static bool stage_is_new(const char *stage, bool force, char *last, size_t n_last) {
         if (!stage || !*stage || strcmp(stage, "done") == 0)    /* the end is the scheduler's line */
-                return;
-        char key[sizeof(c->log_stage)];
+                return false;
+        char key[160];
         size_t n = 0;
         for (const char *p = stage; *p && n + 1 < sizeof(key); p++)
                 if (!(*p >= '0' && *p <= '9') && *p != '.')
                         key[n++] = *p;
         key[n] = 0;
-        if (!force && strcmp(key, c->log_stage) == 0)
-                return;
-        snprintf(c->log_stage, sizeof(c->log_stage), "%s", key);
-        log_line(c, RSD_JOB_LOG_INFO, stage);
+        if (!force && strcmp(key, last) == 0)
+                return false;
+        snprintf(last, n_last, "%s", key);
+        return true;
+}
+
+static void log_stage(rsd_job_ctx *c, const char *stage, bool force) {
+        if (stage_is_new(stage, force, c->log_stage, sizeof(c->log_stage)))
+                log_line(c, RSD_JOB_LOG_INFO, stage);
 }
 
 static int64_t log_last_seq(rsd_store *s, int64_t id) {
@@ -791,7 +817,14 @@ int rsd_jobs_submit(rsd_jobs *j, const char *kind, cJSON *params, int64_t scene_
         return 0;
 }
 
+static external_job *find_external(rsd_jobs *j, int64_t id);
+
 int rsd_jobs_cancel(rsd_jobs *j, int64_t id) {
+        external_job *e = find_external(j, id);
+        if (e) {
+                e->cancel(e->user);     /* it ends the job (rsd_jobs_external_end) itself */
+                return 0;
+        }
         uv_mutex_lock(&j->lock);
         int found = 0;
         for (int i = 0; i < j->qlen; i++)
@@ -834,7 +867,7 @@ int rsd_jobs_running(rsd_jobs *j) {
         for (int i = 0; i < j->n_workers; i++)
                 n += j->workers[i].running_id != 0;
         uv_mutex_unlock(&j->lock);
-        return n;
+        return n + j->n_ext;
 }
 
 int rsd_jobs_queued(rsd_jobs *j) {
@@ -842,4 +875,99 @@ int rsd_jobs_queued(rsd_jobs *j) {
         int n = j->qlen;
         uv_mutex_unlock(&j->lock);
         return n;
+}
+
+/* ---- jobs the loop runs ---- */
+
+static external_job *find_external(rsd_jobs *j, int64_t id) {
+        for (int i = 0; i < j->n_ext; i++)
+                if (j->ext[i].id == id)
+                        return &j->ext[i];
+        return NULL;
+}
+
+int rsd_jobs_external_begin(rsd_jobs *j, const char *kind, const cJSON *params, int64_t scene_id,
+                            void (*cancel)(void *user), void *user, int64_t *ret_id) {
+        if (j->n_ext >= MAX_EXTERNAL)
+                return -EBUSY;
+        rsd_store *s = j->d->store;
+        char now[32];
+        now_iso(now, sizeof(now));
+        char *text = params ? cJSON_PrintUnformatted(params) : strdup("{}");
+        if (!text)
+                return -ENOMEM;
+        sqlite3_stmt *st;
+        int rc = sqlite3_prepare_v2(rsd_store_db(s), "INSERT INTO jobs (kind, params, state, scene_id, created_at, "
+                                    "started_at) VALUES (?1, ?2, 'running', ?3, ?4, ?4)", -1, &st, NULL);
+        if (rc != SQLITE_OK) {
+                free(text);
+                return rsd_store_fail(s, rc);
+        }
+        sqlite3_bind_text(st, 1, kind, -1, SQLITE_STATIC);
+        sqlite3_bind_text(st, 2, text, -1, SQLITE_TRANSIENT);
+        if (scene_id > 0)
+                sqlite3_bind_int64(st, 3, scene_id);
+        else
+                sqlite3_bind_null(st, 3);
+        sqlite3_bind_text(st, 4, now, -1, SQLITE_TRANSIENT);
+        rc = sqlite3_step(st);
+        sqlite3_finalize(st);
+        if (rc != SQLITE_DONE) {
+                free(text);
+                return rsd_store_fail(s, rc);
+        }
+        external_job *e = &j->ext[j->n_ext++];
+        memset(e, 0, sizeof(*e));
+        e->id = sqlite3_last_insert_rowid(rsd_store_db(s));
+        snprintf(e->kind, sizeof(e->kind), "%s", kind);
+        e->cancel = cancel;
+        e->user = user;
+        push_event(j, RSD_TOPIC_JOB, "job.state", state_event(e->id, kind, "running", NULL, NULL));
+        char line[1200];
+        snprintf(line, sizeof(line), "started: %s %s", kind, text);
+        free(text);
+        log_line_to(j, s, e->id, e->kind, &e->log_seq, RSD_JOB_LOG_INFO, line);
+        *ret_id = e->id;
+        return 0;
+}
+
+void rsd_jobs_external_progress(rsd_jobs *j, int64_t id, double fraction, const char *stage) {
+        external_job *e = find_external(j, id);
+        if (!e)
+                return;
+        if (stage_is_new(stage, false, e->log_stage, sizeof(e->log_stage)))
+                log_line_to(j, j->d->store, id, e->kind, &e->log_seq, RSD_JOB_LOG_INFO, stage);
+        uint64_t now = rsd_now_usec();
+        if (now - e->last_db >= PROGRESS_DB_INTERVAL_USEC) {
+                e->last_db = now;
+                save_progress(j->d->store, id, fraction, stage);
+        }
+        cJSON *p = cJSON_CreateObject();
+        cJSON_AddNumberToObject(p, "job_id", (double)id);
+        cJSON_AddStringToObject(p, "kind", e->kind);
+        cJSON_AddNumberToObject(p, "progress", RSD_CLAMP(fraction, 0.0, 1.0));
+        cJSON_AddStringToObject(p, "stage", stage ? stage : "");
+        cJSON_AddNullToObject(p, "scene_id");
+        push_event(j, RSD_TOPIC_JOB, "job.progress", p);
+}
+
+void rsd_jobs_external_end(rsd_jobs *j, int64_t id, const char *state, const char *error, cJSON *result) {
+        external_job *e = find_external(j, id);
+        if (!e) {
+                cJSON_Delete(result);
+                return;
+        }
+        rsd_store *s = j->d->store;
+        if (strcmp(state, "done") == 0)
+                log_line_to(j, s, id, e->kind, &e->log_seq, RSD_JOB_LOG_INFO, "done");
+        else {
+                char line[1200];
+                snprintf(line, sizeof(line), "%s: %s", state, error ? error : "");
+                log_line_to(j, s, id, e->kind, &e->log_seq,
+                            strcmp(state, "cancelled") == 0 ? RSD_JOB_LOG_WARNING : RSD_JOB_LOG_ERROR, line);
+        }
+        if (set_state(s, id, state, error, result, false, true) < 0)
+                log_error("job %lld: cannot record its end (%s): %s", (long long)id, state, rsd_store_errmsg(s));
+        push_event(j, RSD_TOPIC_JOB, "job.state", state_event(id, e->kind, state, error, result));
+        *e = j->ext[--j->n_ext];
 }

@@ -60,6 +60,15 @@ int rsd_jobs_queued(rsd_jobs *j);
 int rsd_jobs_get_json(rsd_jobs *j, int64_t id, cJSON **ret);
 int rsd_jobs_list_json(rsd_jobs *j, const char *state, int limit, cJSON **ret);
 
+/* Jobs the loop runs itself (a recording keeps the camera's pace on the loop, not on a
+ * worker): the scheduler keeps their row, progress, log and end like any job's, and
+ * job.cancel calls cancel(user), after which the owner ends the job. Loop thread. */
+int rsd_jobs_external_begin(rsd_jobs *j, const char *kind, const cJSON *params, int64_t scene_id,
+                            void (*cancel)(void *user), void *user, int64_t *ret_id);
+void rsd_jobs_external_progress(rsd_jobs *j, int64_t id, double fraction, const char *stage);
+/* state: done, failed or cancelled; takes result. */
+void rsd_jobs_external_end(rsd_jobs *j, int64_t id, const char *state, const char *error, cJSON *result);
+
 /* For run functions, on the worker thread. */
 rsd_store *rsd_job_store(rsd_job_ctx *c);
 const cJSON *rsd_job_params(rsd_job_ctx *c);

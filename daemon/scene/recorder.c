@@ -9,6 +9,7 @@
 #include "common/util.h"
 #include "daemon/device/sim.h"
 #include "daemon/image/image.h"
+#include "daemon/jobs/jobs.h"
 #include "daemon/scene/process.h"
 
 /* Encodes in flight at once. A frame arriving while all are busy is dropped and counted:
@@ -58,6 +59,7 @@ struct rsd_recorder {
          * index order, so the stored frames of a scene that ends early are a prefix. */
         encode_job *ready[MAX_IN_FLIGHT];
         int next_store;
+        int64_t job_id;         /* its row among the jobs (kind "record"); 0: none */
 };
 
 double rsd_motion_fraction(const uint8_t *rgb, const uint8_t *ref, int n, int threshold) {
@@ -107,6 +109,11 @@ static void emit_progress(rsd_recorder *r) {
         else
                 cJSON_AddNullToObject(p, "eta_s");
         rsd_daemon_emit(r->d, RSD_TOPIC_SCENE, "scene.progress", p);
+        if (r->job_id && r->d->jobs) {
+                char stage[96];
+                snprintf(stage, sizeof(stage), "recording: %d of %d frames, %d dropped", r->stored, r->total, r->dropped);
+                rsd_jobs_external_progress(r->d->jobs, r->job_id, r->total ? (double)r->stored / r->total : 1, stage);
+        }
 }
 
 static void emit_state(rsd_daemon *d, int64_t scene_id, const char *state, const char *reason) {
@@ -166,6 +173,16 @@ static void recorder_finish(rsd_recorder *r, const char *state, const char *reas
                 log_warning("scene %lld: %s: %s", (long long)r->scene_id, state, reason ? reason : "");
         emit_progress(r);
         emit_state(d, r->scene_id, state, reason);
+        if (r->job_id && d->jobs) {
+                cJSON *res = cJSON_CreateObject();
+                cJSON_AddNumberToObject(res, "scene_id", (double)r->scene_id);
+                cJSON_AddNumberToObject(res, "frames", r->stored);
+                cJSON_AddNumberToObject(res, "dropped", r->dropped);
+                cJSON_AddNumberToObject(res, "flagged", r->flagged);
+                bool ok = strcmp(state, "complete") == 0, cancelled = reason && strcmp(reason, "cancelled") == 0;
+                rsd_jobs_external_end(d->jobs, r->job_id, ok ? "done" : cancelled ? "cancelled" : "failed",
+                                      ok ? NULL : reason, res);
+        }
         d->recorder = NULL;
         __atomic_store_n(&d->recording_active, 0, __ATOMIC_RELAXED);
         rsd_daemon_status_changed(d);
@@ -351,6 +368,10 @@ static void recorder_take_frame(rsd_recorder *r, const rsd_frame *f) {
         }
 }
 
+static void record_cancel(void *user) {
+        rsd_recorder_abort(user, "cancelled");
+}
+
 int rsd_recorder_start(rsd_daemon *d, const rsd_record_params *p, int64_t *ret_scene_id, bool *ret_storage) {
         *ret_storage = false;
         rsd_camera *cam = d->camera;
@@ -404,6 +425,20 @@ int rsd_recorder_start(rsd_daemon *d, const rsd_record_params *p, int64_t *ret_s
         }
         log_info("scene %lld: recording %d frames at %dx%d@%d, label \"%s\"", (long long)id, p->frames,
                  p->mode.width, p->mode.height, p->mode.fps, p->label ? p->label : "");
+        if (d->jobs) {
+                /* a job like the others for job list/log; the recorder runs it on the loop */
+                cJSON *jp = cJSON_CreateObject();
+                cJSON_AddNumberToObject(jp, "frames", p->frames);
+                cJSON_AddStringToObject(jp, "label", p->label ? p->label : "");
+                cJSON_AddNumberToObject(jp, "width", p->mode.width);
+                cJSON_AddNumberToObject(jp, "height", p->mode.height);
+                cJSON_AddNumberToObject(jp, "fps", p->mode.fps);
+                int kj = rsd_jobs_external_begin(d->jobs, "record", jp, id, record_cancel, d, &r->job_id);
+                cJSON_Delete(jp);
+                if (kj < 0)
+                        log_warning_errno(kj, "scene %lld: cannot list the recording among the jobs: %m, ignoring",
+                                          (long long)id);
+        }
         emit_state(d, id, "recording", NULL);
         rsd_daemon_status_changed(d);
         *ret_scene_id = id;

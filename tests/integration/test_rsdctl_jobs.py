@@ -466,6 +466,36 @@ class Jobs(RsdTestCase):
         self.assertCallFails(self.c, "job.log", {"id": jid, "after": -1}, rsdtest.INVALID_PARAMS, "after")
         self.assertCallFails(self.c, "job.log", {"id": 987654}, rsdtest.NOT_FOUND)
 
+    def test_recording_is_a_job(self):
+        ev = self.client(self.daemon)
+        ev.call("events.subscribe", {"topics": ["job", "scene"]})
+        sid = self.c.call("scene.record", {"frames": 45, "label": "as-job"})["scene_id"]
+        running = [j for j in self.c.call("job.list", {"state": "running"})["jobs"] if j["kind"] == "record"]
+        self.assertEqual(len(running), 1, running)
+        jid = running[0]["id"]
+        self.assertEqual(running[0]["scene_id"], sid)
+        got = ev.collect_until(lambda m: m.get("method") == "job.state" and m["params"]["job_id"] == jid
+                               and m["params"]["state"] != "running", 60)
+        job = self.c.call("job.get", {"id": jid})
+        self.assertEqual((job["state"], job["result"]["scene_id"], job["result"]["frames"]), ("done", sid, 45), job)
+        self.assertEqual(job["result"]["dropped"], self.c.call("scene.get", {"id": sid})["frames_dropped"])
+        self.assertTrue(any(m.get("method") == "job.progress" and m["params"]["job_id"] == jid for m in got))
+        res = self.assertCtl(self.ctl("job", "log", jid))
+        self.assertIn("started: record", res.stdout)
+        self.assertIn("recording: ", res.stdout)
+        self.assertTrue(res.stdout.splitlines()[-1].endswith("info     done"), res.stdout)
+        res = self.assertCtl(self.ctl("job", "list"))
+        self.assertRegex(res.stdout, r"\n *%d +record +done" % jid)
+        # job cancel stops a recording as scene cancel does
+        sid2 = self.c.call("scene.record", {"frames": 3000})["scene_id"]
+        jid2 = [j for j in self.c.call("job.list", {"state": "running"})["jobs"] if j["kind"] == "record"][0]["id"]
+        self.assertCtl(self.ctl("job", "cancel", jid2))
+        ev.collect_until(lambda m: m.get("method") == "job.state" and m["params"]["job_id"] == jid2
+                         and m["params"]["state"] != "running", 60)
+        self.assertEqual(self.c.call("job.get", {"id": jid2})["state"], "cancelled")
+        scene = self.c.call("scene.get", {"id": sid2})
+        self.assertEqual((scene["state"], scene["reason"]), ("failed", "cancelled"))
+
     def test_no_wait_and_job_wait(self):
         res = self.assertCtl(self.ctl("scene", "process", self.sid, "--no-wait"))
         jid = int(res.stdout.strip())
