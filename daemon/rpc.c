@@ -1021,7 +1021,7 @@ static const rsd_method methods[] = {
         {"model.weights",    rsd_rpc_model_weights, {"name", "version", "offset", "max_bytes"}},
         {"augment.open",     rsd_rpc_augment_open,  {"generator", "scenes", "label", "gt", "batch", "width", "height",
                                                      "seed", "rank", "world", "lookahead", "per_scene", "start", "files",
-                                                     "transport"}},
+                                                     "transport", "image"}},
         {"augment.next",     rsd_rpc_augment_next,  {"stream", "release"}},
         {"augment.close",    rsd_rpc_augment_close, {"stream"}},
         {"augment.release",  rsd_rpc_augment_release, {"stream", "release"}},
@@ -1042,6 +1042,11 @@ void rsd_rpc_dispatch(rsd_client *c, const char *method, const cJSON *params, rs
                         continue;
                 if (params && check_param_names(reply, m, params) < 0)
                         return;
+                if (reply->n_in_atts && m->fn != rsd_rpc_augment_open) {
+                        rsd_reply_error(reply, RSD_RPC_INVALID_PARAMS, "%s takes no attachments (augment.open is the "
+                                        "one method that does)", method);
+                        return;
+                }
                 log_debug("rpc: %s", method);
                 if (m->fn(d, c, params, reply) < 0 || reply->error_code) {
                         cJSON_Delete(reply->result);

@@ -29,6 +29,12 @@ struct rsd_client {
         bool reading, closing, close_after_write, resuming;
         int refs;                     /* deferred answers that point here */
         bool dead;                    /* closed, kept only for those */
+        /* a request whose attachments are arriving: dispatched once they are all here */
+        cJSON *att_req;
+        rsd_attachment *in_atts;
+        size_t n_in, in_cur;
+        uint64_t in_off;
+        bool in_discard;              /* too large: read and dropped, then refused */
 };
 
 struct rsd_deferred {
@@ -104,6 +110,18 @@ void rsd_reply_done(rsd_reply *r) {
 
 /* ---- clients ---- */
 
+static void in_atts_free(rsd_client *c) {
+        for (size_t i = 0; i < c->n_in; i++)
+                free((void *)c->in_atts[i].data);
+        free(c->in_atts);
+        c->in_atts = NULL;
+        c->n_in = c->in_cur = 0;
+        c->in_off = 0;
+        cJSON_Delete(c->att_req);
+        c->att_req = NULL;
+        c->in_discard = false;
+}
+
 static void client_on_close(uv_handle_t *h) {
         rsd_client *c = (rsd_client *)h;
         rsd_server *s = c->server;
@@ -117,6 +135,7 @@ static void client_on_close(uv_handle_t *h) {
                 c->next->prev = c->prev;
         s->n_clients--;
         rsd_line_reader_free(&c->reader);
+        in_atts_free(c);
         free(c->readbuf);
         c->readbuf = NULL;
         log_debug("client %u: closed", c->id);
@@ -137,6 +156,7 @@ static void client_close(rsd_client *c) {
 
 static void client_pause_or_resume(rsd_client *c);
 static int on_line(void *user, char *line, size_t len);
+static int on_raw(void *user, const char *data, size_t len);
 static void on_alloc(uv_handle_t *h, size_t suggested, uv_buf_t *buf);
 static void on_read(uv_stream_t *st, ssize_t nread, const uv_buf_t *buf);
 
@@ -361,6 +381,11 @@ static void handle_request(rsd_client *c, cJSON *req) {
         int code = rsd_msg_validate_request(req, &id, &method, &params, &why);
         reply.client = c;
         reply.id = id;
+        reply.in_atts = c->in_atts;
+        reply.n_in_atts = c->n_in;
+        if (!code && c->in_discard)
+                code = RSD_RPC_TOO_LARGE, why = "the request's attachments are larger than the "
+                                                  RSD_REQUEST_ATTACH_MAX_TEXT " a request may carry";
         if (code == RSD_RPC_INVALID_REQUEST) {
                 /* Without a valid envelope this cannot be a notification: always answer. */
                 client_send_error(c, id, code, why);
@@ -377,6 +402,91 @@ static void handle_request(rsd_client *c, cJSON *req) {
         send_reply(c, id, &reply);
 }
 
+/* A request with "attachments" in its params: their bytes follow its line (as a result's
+ * follow the response line). Takes req; 1 when it waits for the bytes, 0 when it has none,
+ * negative for a malformed list (the stream cannot be resynchronised). */
+static int expect_attachments(rsd_client *c, cJSON *req) {
+        cJSON *params = cJSON_GetObjectItemCaseSensitive(req, "params");
+        cJSON *list = cJSON_IsObject(params) ? cJSON_DetachItemFromObjectCaseSensitive(params, "attachments") : NULL;
+        if (!list)
+                return 0;
+        int n = cJSON_IsArray(list) ? cJSON_GetArraySize(list) : -1;
+        uint64_t total = 0;
+        const cJSON *a;
+        bool ok = n >= 0 && n <= RSD_REQUEST_ATTACH_COUNT_MAX;
+        const cJSON *items = ok ? list : NULL;
+        cJSON_ArrayForEach(a, items) {
+                const cJSON *nb = cJSON_GetObjectItemCaseSensitive(a, "nbytes");
+                const cJSON *nm = cJSON_GetObjectItemCaseSensitive(a, "name");
+                ok = ok && cJSON_IsNumber(nb) && nb->valuedouble >= 0 && nb->valuedouble <= 1e15 &&
+                     nb->valuedouble == (double)(uint64_t)nb->valuedouble && cJSON_IsString(nm);
+                if (ok)
+                        total += (uint64_t)nb->valuedouble;
+        }
+        if (!ok) {
+                cJSON_Delete(list);
+                return -EBADMSG;
+        }
+        c->in_atts = n ? calloc((size_t)n, sizeof(*c->in_atts)) : NULL;
+        c->n_in = (size_t)n;
+        c->in_discard = total > RSD_REQUEST_ATTACH_MAX;
+        int i = 0;
+        cJSON_ArrayForEach(a, list) {
+                rsd_attachment *t = &c->in_atts[i++];
+                snprintf(t->name, sizeof(t->name), "%s", cJSON_GetObjectItemCaseSensitive(a, "name")->valuestring);
+                const cJSON *dt = cJSON_GetObjectItemCaseSensitive(a, "dtype"), *sh, *d;
+                if (cJSON_IsString(dt))
+                        snprintf(t->dtype, sizeof(t->dtype), "%s", dt->valuestring);
+                sh = cJSON_GetObjectItemCaseSensitive(a, "shape");
+                if (!cJSON_IsArray(sh))
+                        sh = NULL;
+                cJSON_ArrayForEach(d, sh)
+                        if (t->ndim < 4 && cJSON_IsNumber(d))
+                                t->shape[t->ndim++] = (int64_t)d->valuedouble;
+                t->nbytes = (size_t)cJSON_GetObjectItemCaseSensitive(a, "nbytes")->valuedouble;
+                if (!c->in_discard && !(t->data = malloc(t->nbytes ? t->nbytes : 1)))
+                        c->in_discard = true;   /* refused like one too large */
+        }
+        cJSON_Delete(list);
+        c->att_req = req;
+        c->in_cur = 0;
+        c->in_off = 0;
+        if (total == 0)
+                return 1;   /* the caller dispatches at once */
+        rsd_line_reader_expect_raw(&c->reader, total);
+        return 2;
+}
+
+/* Attachment bytes of the request waiting in att_req; dispatches it after the last. */
+static int on_raw(void *user, const char *data, size_t len) {
+        rsd_client *c = user;
+        while (len > 0 && c->in_cur < c->n_in) {
+                rsd_attachment *t = &c->in_atts[c->in_cur];
+                size_t n = t->nbytes - (size_t)c->in_off < len ? t->nbytes - (size_t)c->in_off : len;
+                if (!c->in_discard)
+                        memcpy((char *)t->data + c->in_off, data, n);
+                c->in_off += n;
+                data += n;
+                len -= n;
+                if (c->in_off == t->nbytes) {
+                        c->in_cur++;
+                        c->in_off = 0;
+                }
+        }
+        while (c->in_cur < c->n_in && c->in_atts[c->in_cur].nbytes == 0)
+                c->in_cur++;
+        if (c->in_cur == c->n_in && c->att_req) {
+                cJSON *req = c->att_req;
+                c->att_req = NULL;
+                handle_request(c, req);
+                cJSON_Delete(req);
+                in_atts_free(c);
+                if (c->closing)
+                        return -ECONNRESET;
+        }
+        return 0;
+}
+
 static int on_line(void *user, char *line, size_t len) {
         rsd_client *c = user;
         int code;
@@ -385,6 +495,26 @@ static int on_line(void *user, char *line, size_t len) {
                 client_send_error(c, NULL, RSD_RPC_PARSE_ERROR, "parse error: the line is not valid JSON");
                 return 0;
         }
+        int w = expect_attachments(c, req);
+        if (w < 0) {
+                log_warning("client %u: a request with a malformed \"attachments\" list; closing the connection",
+                            c->id);
+                client_send_error(c, cJSON_GetObjectItemCaseSensitive(req, "id"), RSD_RPC_INVALID_REQUEST,
+                                  "\"attachments\" must be a list of at most " RSD_REQUEST_ATTACH_COUNT_MAX_TEXT
+                                  " objects with a name and an integer nbytes");
+                cJSON_Delete(req);
+                c->close_after_write = true;
+                if (c->reading)
+                        uv_read_stop((uv_stream_t *)&c->pipe);
+                c->reading = false;
+                if (c->queued == 0)
+                        client_close(c);
+                return -ECONNRESET;
+        }
+        if (w == 2)
+                return 0;               /* on_raw dispatches it */
+        if (w == 1)
+                return on_raw(c, NULL, 0) < 0 ? -ECONNRESET : 0;
         handle_request(c, req);
         cJSON_Delete(req);
         /* A handler may have closed the client, or it may now be over its high-water mark:
@@ -431,7 +561,7 @@ static void on_read(uv_stream_t *st, ssize_t nread, const uv_buf_t *buf) {
         }
         if (nread == 0 || c->closing)
                 return;
-        client_feed_result(c, rsd_line_reader_feed(&c->reader, buf->base, (size_t)nread, on_line, NULL, c));
+        client_feed_result(c, rsd_line_reader_feed(&c->reader, buf->base, (size_t)nread, on_line, on_raw, c));
 }
 
 /* Backpressure: stop reading requests while the output queue is above half the limit;
@@ -450,7 +580,7 @@ static void client_pause_or_resume(rsd_client *c) {
                 return;
         if (rsd_line_reader_paused(&c->reader)) {
                 c->resuming = true;
-                int k = rsd_line_reader_resume(&c->reader, on_line, NULL, c);
+                int k = rsd_line_reader_resume(&c->reader, on_line, on_raw, c);
                 c->resuming = false;
                 if (k != 0) {
                         /* paused again: the next completed write comes back here */

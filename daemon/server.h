@@ -26,6 +26,12 @@ enum {
 /* A reply under construction. Attachment data listed in atts is owned (free()d). */
 typedef struct rsd_deferred rsd_deferred;
 
+/* What a request may carry after its line ("attachments" in its params, as a result's). */
+#define RSD_REQUEST_ATTACH_MAX (512ull << 20)
+#define RSD_REQUEST_ATTACH_MAX_TEXT "512 MiB"
+#define RSD_REQUEST_ATTACH_COUNT_MAX 256
+#define RSD_REQUEST_ATTACH_COUNT_MAX_TEXT "256"
+
 typedef struct rsd_reply {
         cJSON *result;
         int error_code;              /* 0 = success */
@@ -36,6 +42,10 @@ typedef struct rsd_reply {
         rsd_client *client;
         const cJSON *id;
         bool deferred;
+        /* the request's own attachments (their bytes followed its line); valid during the
+         * handler: a handler that keeps one takes its data and sets it NULL */
+        rsd_attachment *in_atts;
+        size_t n_in_atts;
         /* rsd_reply_pass_fd: a descriptor that goes with the answer (SCM_RIGHTS) */
         bool with_fd;
         int fd;

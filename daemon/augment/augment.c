@@ -75,6 +75,12 @@ typedef struct aug_stream {
         int batch, width, height, lookahead, rank, world;
         uint64_t seed;
         char *db_path;
+        /* images the client sent (augment.open's attachments) instead of scenes: ids are
+         * their indices, the arrays n_ids × height × width */
+        bool images;
+        float *img_depth;
+        uint8_t *img_color;
+        rsd_noise_camera img_cam;
         /* offline (finite) streams: sample g is frame g % per_scene of scene ids[g / per_scene] */
         int64_t per_scene, start, total;
         out_kind out;
@@ -165,9 +171,24 @@ static int scene_get(aug_stream *s, rsd_store *st, scene_cache *cache, int i, co
         if (c->loaded)
                 return 0;
         char err[256];
-        int k = rsd_noise_scene_load(st, s->ids[i], s->gt, &c->sc, err, sizeof(err));
-        if (k < 0)
+        int k;
+        if (s->images) {
+                size_t n = (size_t)s->img_cam.width * (size_t)s->img_cam.height;
+                float *d = malloc(n * sizeof(float));
+                uint8_t *col = s->img_color ? malloc(n * 3) : NULL;
+                if (!d || (s->img_color && !col)) {
+                        free(d);
+                        free(col);
+                        return fail(s, -ENOMEM, "out of memory");
+                }
+                memcpy(d, s->img_depth + (size_t)i * n, n * sizeof(float));
+                if (col)
+                        memcpy(col, s->img_color + (size_t)i * n * 3, n * 3);
+                if ((k = rsd_noise_scene_from_image(&s->img_cam, d, col, &c->sc)) < 0)
+                        return fail(s, k, "image %d: cannot compute its features: %s", i, strerror(-k));
+        } else if ((k = rsd_noise_scene_load(st, s->ids[i], s->gt, &c->sc, err, sizeof(err))) < 0) {
                 return fail(s, k, "%s", err);
+        }
         size_t npx = (size_t)c->sc.width * (size_t)c->sc.height;
         for (size_t p = 0; p < npx; p++)        /* holes as 0, once: samples copy the clean depth */
                 if (!(c->sc.gt_m[p] > 0) || !isfinite(c->sc.gt_m[p]))
@@ -537,7 +558,7 @@ static int produce(aug_stream *s, rsd_store *st) {
                         need = RSD_MAX(need, n);
                         cJSON *e = cJSON_CreateObject();
                         cJSON_AddNumberToObject(e, "index", (double)gi);
-                        cJSON_AddNumberToObject(e, "scene", (double)s->ids[si]);
+                        cJSON_AddNumberToObject(e, s->images ? "image" : "scene", (double)s->ids[si]);
                         if (s->per_scene)
                                 cJSON_AddNumberToObject(e, "frame", (double)J.frame[j]);
                         cJSON_AddItemToArray(bt->samples, e);
@@ -639,6 +660,8 @@ static void stream_free(aug_stream *s) {
                 close(s->shm_fd);
         free(s->ids);
         free(s->db_path);
+        free(s->img_depth);
+        free(s->img_color);
         free(s);
 }
 
@@ -874,6 +897,81 @@ static int scene_size(rsd_store *st, int64_t id, int *w, int *h) {
         return k;
 }
 
+static double num_or(const cJSON *o, const char *key, double def) {
+        const cJSON *v = cJSON_GetObjectItemCaseSensitive(o, key);
+        return cJSON_IsNumber(v) ? v->valuedouble : def;
+}
+
+/* The clean images a client sent as augment.open's attachments: "depth" (<f4 metres, [n, h, w]
+ * or [h, w], 0 = hole) and optionally "color" (|u1, [n, h, w, 3]); "image" describes their
+ * camera. The stream takes the arrays. */
+static int images_param(aug_stream *s, const cJSON *image, const cJSON *params, const char *label, int64_t per_scene,
+                        rsd_reply *r) {
+        if (image && !cJSON_IsObject(image))
+                return rsd_reply_error(r, RSD_RPC_INVALID_PARAMS, "parameter \"image\" must be an object (the "
+                                       "images' camera: camera, fx, fy, cx, cy, baseline_m, depth_scale)");
+        if (label || cJSON_GetObjectItemCaseSensitive(params, "scenes") || per_scene)
+                return rsd_reply_error(r, RSD_RPC_INVALID_PARAMS, "images come instead of \"scenes\" or \"label\", "
+                                       "and not in a finite stream (\"per_scene\")");
+        rsd_attachment *dep = NULL, *col = NULL;
+        for (size_t i = 0; i < r->n_in_atts; i++) {
+                rsd_attachment *a = &r->in_atts[i];
+                if (strcmp(a->name, "depth") == 0 && !dep)
+                        dep = a;
+                else if (strcmp(a->name, "color") == 0 && !col)
+                        col = a;
+                else
+                        return rsd_reply_error(r, RSD_RPC_INVALID_PARAMS, "attachment \"%s\": an augment.open takes one "
+                                               "\"depth\" and at most one \"color\"", a->name);
+        }
+        if (!dep)
+                return rsd_reply_error(r, RSD_RPC_INVALID_PARAMS, "with \"image\", attach the clean depth as "
+                                       "\"depth\" (<f4, [n, height, width], metres)");
+        int n = dep->ndim == 3 ? (int)dep->shape[0] : 1, h = (int)dep->shape[dep->ndim - 2],
+            w = (int)dep->shape[dep->ndim - 1];
+        if (strcmp(dep->dtype, "<f4") || (dep->ndim != 2 && dep->ndim != 3) || n < 1 || n > 4096 || w < 16 ||
+            h < 16 || w > 4096 || h > 4096 || dep->nbytes != (size_t)n * h * w * 4)
+                return rsd_reply_error(r, RSD_RPC_INVALID_PARAMS, "attachment \"depth\" must be <f4 [n, height, "
+                                       "width] (1..4096 images of 16..4096 pixels a side) with nbytes to match");
+        if (col && (strcmp(col->dtype, "|u1") || col->ndim != (dep->ndim == 3 ? 4 : 3) ||
+                    col->nbytes != (size_t)n * h * w * 3 || col->shape[col->ndim - 1] != 3 ||
+                    col->shape[col->ndim - 2] != w || col->shape[col->ndim - 3] != h))
+                return rsd_reply_error(r, RSD_RPC_INVALID_PARAMS, "attachment \"color\" must be |u1 [n, height, "
+                                       "width, 3], the depth's images");
+        const cJSON *cm = image ? cJSON_GetObjectItemCaseSensitive(image, "camera") : NULL;
+        if (cm && (!cJSON_IsString(cm) || (strcmp(cm->valuestring, "D435") && strcmp(cm->valuestring, "D415"))))
+                return rsd_reply_error(r, RSD_RPC_INVALID_PARAMS, "image.camera must be D435 or D415");
+        rsd_noise_camera *cam = &s->img_cam;
+        if (rsd_noise_camera_nominal(cm && strcmp(cm->valuestring, "D415") == 0 ? RSD_NOISE_D415 : RSD_NOISE_D435, w,
+                                     h, cam) < 0)
+                return rsd_reply_error(r, RSD_RPC_INVALID_PARAMS, "no nominal calibration for %dx%d: give image.fx", w, h);
+        cam->fx = num_or(image, "fx", cam->fx);
+        cam->fy = num_or(image, "fy", cam->fy);
+        cam->cx = num_or(image, "cx", cam->cx);
+        cam->cy = num_or(image, "cy", cam->cy);
+        cam->baseline_m = num_or(image, "baseline_m", cam->baseline_m);
+        cam->depth_scale = num_or(image, "depth_scale", cam->depth_scale);
+        if (!(cam->fx > 0 && cam->fy > 0 && cam->baseline_m > 0 && cam->baseline_m < 1 && cam->depth_scale > 0 &&
+              cam->depth_scale <= 0.01))
+                return rsd_reply_error(r, RSD_RPC_INVALID_PARAMS, "image: fx and fy must be > 0, baseline_m in (0, 1) m, "
+                                       "depth_scale in (0, 0.01] m");
+        if (!(s->ids = calloc((size_t)n, sizeof(*s->ids))))
+                return rsd_reply_error(r, RSD_RPC_INTERNAL_ERROR, "out of memory");
+        for (int i = 0; i < n; i++)
+                s->ids[i] = i;
+        s->n_ids = n;
+        s->images = true;
+        s->width = w;
+        s->height = h;
+        s->img_depth = (float *)dep->data;      /* taken from the request */
+        dep->data = NULL;
+        if (col) {
+                s->img_color = (uint8_t *)col->data;
+                col->data = NULL;
+        }
+        return 0;
+}
+
 int rsd_rpc_augment_open(rsd_daemon *d, rsd_client *c, const cJSON *params, rsd_reply *r) {
         rsd_augment *a = d->augment;
         const char *gen, *label, *gt, *files, *transport;
@@ -983,6 +1081,12 @@ int rsd_rpc_augment_open(rsd_daemon *d, rsd_client *c, const cJSON *params, rsd_
                 cJSON_AddStringToObject(gj, "kind", s->kind == GEN_VAE ? "vae" : "physical");
                 rsd_model_version_done(&v);
         }
+        const cJSON *image = cJSON_GetObjectItemCaseSensitive(params, "image");
+        if (image || r->n_in_atts) {
+                if ((k = images_param(s, image, params, label, per_scene, r)) < 0)
+                        goto fail;
+                goto sized;
+        }
         /* the scenes */
         cJSON *ids = cJSON_CreateObject();
         if (rsd_rpc_copy_scene_ids(r, params, "scenes", ids) < 0) {
@@ -1036,6 +1140,7 @@ int rsd_rpc_augment_open(rsd_daemon *d, rsd_client *c, const cJSON *params, rsd_
                         s->height = h;
                 }
         }
+sized:
         if (width) {
                 s->width = (int)width;
                 s->height = (int)height;
@@ -1091,9 +1196,13 @@ int rsd_rpc_augment_open(rsd_daemon *d, rsd_client *c, const cJSON *params, rsd_
         r->result = cJSON_CreateObject();
         cJSON_AddNumberToObject(r->result, "stream", (double)s->id);
         cJSON_AddItemToObject(r->result, "generator", gj);
-        cJSON *sa = cJSON_AddArrayToObject(r->result, "scenes");
-        for (int i = 0; i < s->n_ids; i++)
-                cJSON_AddItemToArray(sa, cJSON_CreateNumber((double)s->ids[i]));
+        if (s->images) {
+                cJSON_AddNumberToObject(r->result, "images", s->n_ids);
+        } else {
+                cJSON *sa = cJSON_AddArrayToObject(r->result, "scenes");
+                for (int i = 0; i < s->n_ids; i++)
+                        cJSON_AddItemToArray(sa, cJSON_CreateNumber((double)s->ids[i]));
+        }
         cJSON_AddNumberToObject(r->result, "batch", s->batch);
         cJSON_AddNumberToObject(r->result, "width", s->width);
         cJSON_AddNumberToObject(r->result, "height", s->height);
@@ -1136,6 +1245,8 @@ int rsd_rpc_augment_open(rsd_daemon *d, rsd_client *c, const cJSON *params, rsd_
         return 0;
 fail:
         cJSON_Delete(gj);
+        free(s->img_depth);
+        free(s->img_color);
         if (s->shm)
                 munmap(s->shm, s->slot_bytes * (size_t)s->n_slots);
         if (s->shm_fd >= 0)

@@ -1,6 +1,7 @@
 #include "daemon/model/dataset.h"
 
 #include <errno.h>
+#include <math.h>
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
@@ -124,6 +125,37 @@ int rsd_noise_scene_load(rsd_store *s, int64_t scene_id, rsd_noise_gt gt, rsd_no
                 return k;
         }
         return 0;
+}
+
+int rsd_noise_scene_from_image(const rsd_noise_camera *cam, float *depth_m, uint8_t *color, rsd_noise_scene *sc) {
+        memset(sc, 0, sizeof(*sc));
+        size_t n = (size_t)cam->width * (size_t)cam->height;
+        sc->width = cam->width;
+        sc->height = cam->height;
+        sc->cam = *cam;
+        snprintf(sc->camera_model, sizeof(sc->camera_model), "%s", cam->kind == RSD_NOISE_D415 ? "D415" : "D435");
+        sc->camera_known = true;
+        sc->gt_m = depth_m;
+        sc->color = color;
+        if (!(sc->pixel_class = malloc(n))) {
+                rsd_noise_scene_free(sc);
+                return -ENOMEM;
+        }
+        for (size_t i = 0; i < n; i++) {
+                if (!(depth_m[i] > 0) || !isfinite(depth_m[i]))
+                        depth_m[i] = 0;
+                sc->pixel_class[i] = depth_m[i] > 0 ? 1 : 0;
+                sc->gt_pixels += depth_m[i] > 0;
+        }
+        rsd_features_input in = {
+                .width = sc->width, .height = sc->height,
+                .depth_m = sc->gt_m, .pixel_class = sc->pixel_class, .color = sc->color,
+                .fx = cam->fx, .fy = cam->fy, .cx = cam->cx, .cy = cam->cy, .baseline_m = cam->baseline_m,
+        };
+        int k = rsd_features_compute(&in, NULL, &sc->feat);
+        if (k < 0)
+                rsd_noise_scene_free(sc);
+        return k;
 }
 
 void rsd_noise_scene_free(rsd_noise_scene *sc) {

@@ -39,6 +39,10 @@ typedef enum rsd_noise_gt {
 int rsd_noise_scene_load(rsd_store *s, int64_t scene_id, rsd_noise_gt gt, rsd_noise_scene *ret, char *errbuf,
                          size_t errlen);
 void rsd_noise_scene_free(rsd_noise_scene *sc);
+/* A scene from a clean RGB-D image a client sent (no recording, no kept frames): depth in
+ * metres (0 = hole), colour RGB8 or NULL; takes both buffers (freed on error too). Every
+ * pixel with depth counts as measured. */
+int rsd_noise_scene_from_image(const rsd_noise_camera *cam, float *depth_m, uint8_t *color, rsd_noise_scene *ret);
 
 /* Calls fn for every kept frame (Z16, width·height) in index order; decodes in batches on
  * two threads. fn returns 0 to go on, or a negative value that stops and is returned. */

@@ -261,15 +261,28 @@ class Client:
         return False                           # else an answer nobody waits for: dropped
 
     # -- requests
-    def send_request(self, method, params=None):
-        """Sends a request without waiting for it; returns its id for wait_response()."""
+    def send_request(self, method, params=None, arrays=None):
+        """Sends a request without waiting for it; returns its id for wait_response().
+        arrays: {name: numpy array} sent as the request's attachments (raw, C order)."""
         self._next_id += 1
         rid = self._next_id
-        line = json.dumps({"jsonrpc": "2.0", "id": rid, "method": method, "params": params or {}},
+        params = dict(params or {})
+        bufs = []
+        if arrays:
+            np = _np()
+            atts = []
+            for name, a in arrays.items():
+                a = np.ascontiguousarray(a)
+                atts.append({"name": name, "dtype": a.dtype.str, "shape": list(a.shape), "nbytes": a.nbytes})
+                bufs.append(memoryview(a).cast("B"))
+            params["attachments"] = atts
+        line = json.dumps({"jsonrpc": "2.0", "id": rid, "method": method, "params": params},
                           separators=(",", ":"))
         sock = self._socket()
         sock.settimeout(self.timeout)
         sock.sendall(line.encode() + b"\n")
+        for b in bufs:
+            sock.sendall(b)
         self._pending[rid] = [method, None]
         return rid
 
@@ -347,7 +360,7 @@ AUGMENT_ARRAYS = ("depth", "clean", "color", "valid")
 
 def augment_batches(client_or_path, generator, scenes=None, label=None, batch=8, width=None,
                     height=None, seed=1, rank=0, world=1, lookahead=4, gt=None, max_batches=None,
-                    transport="socket"):
+                    transport="socket", images=None, camera=None):
     """Batches of online augmentation: noisy depth that rsdd generates from the clean depth
     of processed scenes (augment.open, augment.next, augment.close in proto/PROTOCOL.md).
 
@@ -390,6 +403,13 @@ def augment_batches(client_or_path, generator, scenes=None, label=None, batch=8,
                         "truth" (the simulator's clean depth, simulated scenes only)
         max_batches     stop after that many batches (default: never)
         transport       "socket" or "shm" (see above)
+        images          instead of scenes: your own clean RGB-D, (depth, color) with depth
+                        float32 [n, h, w] in metres (0 = hole) and color uint8 [n, h, w, 3]
+                        or None; sent once with augment.open. Samples then carry "image"
+                        (the index) instead of "scene".
+        camera          with images: their camera, {"camera": "D435"|"D415", "fx", "fy",
+                        "cx", "cy", "baseline_m", "depth_scale"}, each optional (default the
+                        model's nominal calibration at that size)
 
     Sample g of batch b is g = (b * batch + j) * world + rank (j = 0 .. batch-1). One
     augment.next is kept outstanding while the consumer works on a batch, so the transfer
@@ -405,6 +425,18 @@ def augment_batches(client_or_path, generator, scenes=None, label=None, batch=8,
         raise ValueError("transport must be socket or shm")
     if transport == "shm":
         params["transport"] = "shm"
+    arrays = None
+    if images is not None:
+        if scenes is not None or label is not None:
+            raise ValueError("give images or scenes/label, not both")
+        np = _np()
+        depth, color = images
+        depth = np.asarray(depth, dtype="<f4")
+        arrays = {"depth": depth}
+        if color is not None:
+            arrays["color"] = np.asarray(color, dtype=np.uint8)
+        params["image"] = dict(camera or {})
+    params["_arrays"] = arrays
     if scenes is not None:
         params["scenes"] = [int(s) for s in scenes]
     for k, v in (("label", label), ("width", width), ("height", height), ("gt", gt)):
@@ -437,7 +469,8 @@ def _augment_batches(client_or_path, params, max_batches):
     stream = None
     rid = None
     try:
-        opened = c.call("augment.open", **params)
+        arrays = params.pop("_arrays", None)
+        opened = c.wait_response(c.send_request("augment.open", params, arrays=arrays))[0]
         stream = opened["stream"]
         shm = None
         if "shm" in opened:

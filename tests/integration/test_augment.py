@@ -494,6 +494,83 @@ class Augment(rsdtest.RsdTestCase):
         self.assertEqual(c.call("job.get", {"id": job})["state"], "running")
         c.call("job.cancel", {"id": job})
 
+    # -- (h) the client's own clean RGB-D as the source; attachments on requests
+    def test_images_from_the_client(self):
+        d = self.start_daemon(fps=30)
+        rc = self.rsd_client(d)
+        h, w = 96, 128
+        rng = np.random.default_rng(4)
+        depth = np.full((3, h, w), 1.2, np.float32)
+        depth[1] += np.linspace(0, 1.5, w, dtype=np.float32)     # a slanted wall
+        depth[2, :, 40:80] = 0.7                                  # a box in front
+        depth[:, :10, :] = 0                                      # holes stay holes
+        color = rng.integers(0, 256, (3, h, w, 3), dtype=np.uint8)
+        cam = {"camera": "D415", "fx": 110.0, "fy": 110.0, "cx": 64.0, "cy": 48.0, "baseline_m": 0.055}
+        for transport in ("socket", "shm"):
+            got = [{k: (v.copy() if k in rsd.AUGMENT_ARRAYS else v) for k, v in b.items()}
+                   for b in rsd.augment_batches(rc, "naive", batch=5, seed=3, max_batches=3, images=(depth, color),
+                                                camera=cam, transport=transport)]
+            seen = set()
+            for b in got:
+                self.assertEqual(b["depth"].shape, (5, h, w))
+                for j, smp in enumerate(b["samples"]):
+                    i = smp["image"]
+                    seen.add(i)
+                    self.assertNotIn("scene", smp)
+                    np.testing.assert_array_equal(b["clean"][j], depth[i], "clean of image %d" % i)
+                    np.testing.assert_array_equal(b["color"][j], color[i], "color of image %d" % i)
+                    self.assertFalse(b["depth"][j][depth[i] == 0].any(), "depth in a hole")
+                    m = b["valid"][j] != 0
+                    err = np.abs(b["depth"][j] - depth[i])[m]
+                    self.assertTrue((err > 0).any() and float(np.median(err)) < 0.1, "noise of image %d" % i)
+            self.assertEqual(seen, {0, 1, 2}, transport)
+            if transport == "socket":
+                first = got
+            else:
+                for a, b in zip(first, got):
+                    np.testing.assert_array_equal(a["depth"], b["depth"])
+        # without colour, and resized
+        b = next(rsd.augment_batches(rc, "naive", batch=2, seed=3, images=(depth[:1], None), width=64, height=48))
+        self.assertEqual((b["depth"].shape, int(b["color"].max())), ((2, 48, 64), 0))
+
+        def fails(params, arrays, code, msg):
+            with self.assertRaises(rsd.RpcError, msg=repr(params)) as e:
+                rc.wait_response(rc.send_request("augment.open", dict({"generator": "naive"}, **params), arrays=arrays))
+            self.assertEqual(e.exception.code, code, str(e.exception))
+            self.assertIn(msg, str(e.exception))
+        fails({"image": {}}, None, INVALID_PARAMS, "depth")
+        fails({"image": {}}, {"depth": depth.astype(np.float64)}, INVALID_PARAMS, "<f4")
+        fails({"image": {}}, {"depth": depth, "color": color[:2]}, INVALID_PARAMS, "color")
+        fails({"image": {}}, {"depth": depth, "mask": color}, INVALID_PARAMS, "mask")
+        fails({"image": {"camera": "D455"}}, {"depth": depth}, INVALID_PARAMS, "camera")
+        fails({"image": {"baseline_m": -1}}, {"depth": depth}, INVALID_PARAMS, "baseline_m")
+        fails({"image": {}, "label": "x"}, {"depth": depth}, INVALID_PARAMS, "instead of")
+        fails({"image": 3}, {"depth": depth}, INVALID_PARAMS, "object")
+        # attachments where a method takes none; the connection serves on
+        with self.assertRaises(rsd.RpcError) as e:
+            rc.wait_response(rc.send_request("daemon.status", {}, arrays={"depth": depth}))
+        self.assertEqual(e.exception.code, INVALID_PARAMS)
+        self.assertIn("takes no attachments", str(e.exception))
+        self.assertEqual(rc.call("daemon.status")["camera"]["state"], "attached")
+        # a malformed attachments list cannot be skipped: the answer says so, the connection closes
+        s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+        s.settimeout(10)
+        s.connect(d.sock)
+        s.sendall(b'{"jsonrpc":"2.0","id":7,"method":"augment.open","params":{"generator":"naive",'
+                  b'"attachments":[{"name":"depth"}]}}\n')
+        data = b""
+        while True:
+            chunk = s.recv(65536)
+            if not chunk:
+                break
+            data += chunk
+        s.close()
+        resp = json.loads(data.splitlines()[0])
+        self.assertEqual((resp["id"], resp["error"]["code"]), (7, -32600), resp)
+        self.assertIn("attachments", resp["error"]["message"])
+        c = self.client(d)
+        self.assertEqual(c.call("daemon.status")["camera"]["state"], "attached")
+
     def test_consumers_that_vanish(self):
         d = self.daemon()
         status = self.client(d)
