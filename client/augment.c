@@ -321,38 +321,8 @@ int verb_augment_run(_unused_ int argc, _unused_ char **argv) {
                 }
                 size_t i = 0;
                 cJSON_ArrayForEach(a, atts) {
-                        const char *name = json_str(a, "name");
-                        if (!name || !export_name_valid(name)) {
-                                progress_clear(&pr);
-                                fprintf(stderr, "rsdctl: protocol error: refusing attachment name \"%s\"\n",
-                                        name ? name : "(none)");
-                                r = EXIT_CONNECT;
+                        if ((r = export_write_attachment(&pr, dir, a, &m->atts[i++], &bytes)) != EXIT_OK)
                                 goto finish;
-                        }
-                        const void *data = m->atts[i].data;
-                        size_t len = m->atts[i].nbytes;
-                        char *npy = NULL;
-                        size_t nl = strlen(name);
-                        if (nl > 4 && strcmp(name + nl - 4, ".npy") == 0) {
-                                int k = export_npy_file(a, &m->atts[i], &npy, &len);
-                                if (k < 0) {
-                                        progress_clear(&pr);
-                                        fprintf(stderr, "rsdctl: protocol error: attachment \"%s\" is not an array\n", name);
-                                        r = k == -ENOMEM ? oom() : EXIT_CONNECT;
-                                        goto finish;
-                                }
-                                if (npy)
-                                        data = npy;
-                        }
-                        int k = export_write_file(dir, name, data, len);
-                        free(npy);
-                        if (k < 0) {
-                                progress_clear(&pr);
-                                r = EXIT_DAEMON;
-                                goto finish;
-                        }
-                        bytes += len;
-                        i++;
                 }
                 written += nsamples;
                 m = rpc_msg_free(m);

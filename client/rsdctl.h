@@ -110,6 +110,12 @@ int export_write_file(const char *dir, const char *name, const void *data, size_
  * array with a .npy 1.0 header in front (*ret malloc'd). -EBADMSG when neither. */
 int export_npy_file(const cJSON *meta, const rsd_attachment *a, char **ret, size_t *ret_len);
 
+/* One attachment of an export-layout answer written under dir (its name checked, a raw
+ * .npy array given its header); adds its size to *bytes. An exit status, after a message
+ * (the progress line cleared first). */
+int export_write_attachment(progress *p, const char *dir, const cJSON *meta, const rsd_attachment *a,
+                            uint64_t *bytes);
+
 /* "1,2,3" as a JSON array of scene ids; NULL after a usage error (*ret its exit status). */
 cJSON *parse_id_list(const char *verb, const char *opt, const char *s, int *ret);
 

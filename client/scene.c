@@ -1166,6 +1166,44 @@ int export_npy_file(const cJSON *meta, const rsd_attachment *a, char **ret, size
         return 0;
 }
 
+int export_write_attachment(progress *p, const char *dir, const cJSON *meta, const rsd_attachment *a,
+                            uint64_t *bytes) {
+        const char *name = json_str(meta, "name");
+        if (!name || !export_name_valid(name)) {
+                progress_clear(p);
+                char *e = str_escape(name ? name : "(none)");
+                fprintf(stderr, "rsdctl: protocol error: refusing attachment name \"%s\"\n", e ? e : "");
+                free(e);
+                return EXIT_CONNECT;
+        }
+        const void *data = a->data;
+        size_t len = a->nbytes;
+        char *npy = NULL;
+        if (has_suffix(name, ".npy")) {
+                int k = export_npy_file(meta, a, &npy, &len);
+                if (k == -ENOMEM)
+                        return oom();
+                if (k < 0) {
+                        progress_clear(p);
+                        char *e = str_escape(name);
+                        fprintf(stderr, "rsdctl: protocol error: attachment \"%s\" is neither a .npy file nor an array "
+                                        "with dtype and shape\n", e ? e : "");
+                        free(e);
+                        return EXIT_CONNECT;
+                }
+                if (npy)
+                        data = npy;
+        }
+        int k = export_write_file(dir, name, data, len);
+        free(npy);
+        if (k < 0) {
+                progress_clear(p);
+                return EXIT_DAEMON;
+        }
+        *bytes += len;
+        return EXIT_OK;
+}
+
 int verb_scene_export(_unused_ int argc, char **argv) {
         int64_t id;
         int r = get_id_arg("scene export", argv[0], &id);
@@ -1266,41 +1304,11 @@ int verb_scene_export(_unused_ int argc, char **argv) {
                         if (got_signal)
                                 break;
                         const char *name = json_str(a, "name");
-                        if (!name || !export_name_valid(name)) {
-                                progress_clear(&p);
-                                char *e = str_escape(name ? name : "(none)");
-                                fprintf(stderr, "rsdctl: protocol error: refusing attachment name \"%s\"\n", e ? e : "");
-                                free(e);
-                                r = EXIT_CONNECT;
+                        int k = export_write_attachment(&p, dir, a, &m->atts[i], &bytes);
+                        if (k != EXIT_OK) {
+                                r = k;
                                 goto finish;
                         }
-                        const void *data = m->atts[i].data;
-                        size_t len = m->atts[i].nbytes;
-                        char *npy = NULL;
-                        if (has_suffix(name, ".npy")) {
-                                int k = export_npy_file(a, &m->atts[i], &npy, &len);
-                                if (k == -ENOMEM)
-                                        goto oom;
-                                if (k < 0) {
-                                        progress_clear(&p);
-                                        char *e = str_escape(name);
-                                        fprintf(stderr, "rsdctl: protocol error: attachment \"%s\" is neither a .npy file "
-                                                        "nor an array with dtype and shape\n", e ? e : "");
-                                        free(e);
-                                        r = EXIT_CONNECT;
-                                        goto finish;
-                                }
-                                if (npy)
-                                        data = npy;
-                        }
-                        int k = export_write_file(dir, name, data, len);
-                        free(npy);
-                        if (k < 0) {
-                                progress_clear(&p);
-                                r = EXIT_DAEMON;
-                                goto finish;
-                        }
-                        bytes += len;
                         files++;
                         if (has_prefix(name, "dropout/") || has_prefix(name, "residual/") || has_prefix(name, "noise/"))
                                 noise_files++;

@@ -665,6 +665,17 @@ static void stream_free(aug_stream *s) {
         free(s);
 }
 
+/* The batch is in r (k < 0: an attachment could not be added, r says so instead). */
+static void batch_sent(aug_stream *s, aug_batch *b, rsd_reply *r, int k) {
+        batch_free(b);
+        if (k < 0) {
+                cJSON_Delete(r->result);
+                r->result = NULL;
+                rsd_reply_error(r, RSD_RPC_INTERNAL_ERROR, "out of memory");
+        }
+        s->delivered++;
+}
+
 /* Answers r with the oldest batch of s (taken off the ring). */
 static void batch_reply(aug_stream *s, aug_batch *b, rsd_reply *r) {
         int64_t B = b->n, H = s->height, W = s->width;     /* a finite stream's last batch: fewer */
@@ -704,13 +715,7 @@ static void batch_reply(aug_stream *s, aug_batch *b, rsd_reply *r) {
                                                         &len, f->data, f->len);
                         f->data = NULL;
                 }
-                batch_free(b);
-                if (k < 0) {
-                        cJSON_Delete(r->result);
-                        r->result = NULL;
-                        rsd_reply_error(r, RSD_RPC_INTERNAL_ERROR, "out of memory");
-                }
-                s->delivered++;
+                batch_sent(s, b, r, k);
                 return;
         }
         int k = rsd_reply_attach(r, "depth", "<f4", NULL, 3, shape3, b->depth, n * sizeof(float));
@@ -721,13 +726,7 @@ static void batch_reply(aug_stream *s, aug_batch *b, rsd_reply *r) {
         b->color = NULL;
         k |= rsd_reply_attach(r, "valid", "|u1", NULL, 3, shape3, b->valid, n);
         b->valid = NULL;
-        batch_free(b);
-        if (k < 0) {
-                cJSON_Delete(r->result);
-                r->result = NULL;
-                rsd_reply_error(r, RSD_RPC_INTERNAL_ERROR, "out of memory");
-        }
-        s->delivered++;
+        batch_sent(s, b, r, k);
 }
 
 static aug_batch *take(aug_stream *s) {

@@ -774,38 +774,48 @@ void rsd_jobs_free(rsd_jobs *j) {
         uv_close((uv_handle_t *)&j->async, on_async_closed);
 }
 
+/* A new row: queued, or running from now (a job the loop runs). params_text JSON. */
+static int insert_job(rsd_store *s, const char *kind, const char *params_text, bool running, int64_t scene_id,
+                      int64_t *ret_id) {
+        char now[32];
+        now_iso(now, sizeof(now));
+        sqlite3_stmt *st;
+        int rc = sqlite3_prepare_v2(rsd_store_db(s), "INSERT INTO jobs (kind, params, state, scene_id, created_at, "
+                                    "started_at) VALUES (?1, ?2, ?5, ?3, ?4, CASE WHEN ?5 = 'running' THEN ?4 END)",
+                                    -1, &st, NULL);
+        if (rc != SQLITE_OK)
+                return rsd_store_fail(s, rc);
+        sqlite3_bind_text(st, 1, kind, -1, SQLITE_STATIC);
+        sqlite3_bind_text(st, 2, params_text, -1, SQLITE_TRANSIENT);
+        if (scene_id > 0)
+                sqlite3_bind_int64(st, 3, scene_id);
+        else
+                sqlite3_bind_null(st, 3);
+        sqlite3_bind_text(st, 4, now, -1, SQLITE_TRANSIENT);
+        sqlite3_bind_text(st, 5, running ? "running" : "queued", -1, SQLITE_STATIC);
+        rc = sqlite3_step(st);
+        sqlite3_finalize(st);
+        if (rc != SQLITE_DONE)
+                return rsd_store_fail(s, rc);
+        *ret_id = sqlite3_last_insert_rowid(rsd_store_db(s));
+        return 0;
+}
+
 int rsd_jobs_submit(rsd_jobs *j, const char *kind, cJSON *params, int64_t scene_id, int64_t *ret_id) {
         rsd_store *s = j->d->store;
         if (!find_kind(j, kind)) {
                 cJSON_Delete(params);
                 return -EINVAL;
         }
-        char now[32];
-        now_iso(now, sizeof(now));
         char *text = params ? cJSON_PrintUnformatted(params) : strdup("{}");
         cJSON_Delete(params);
         if (!text)
                 return -ENOMEM;
-        sqlite3_stmt *st;
-        int rc = sqlite3_prepare_v2(rsd_store_db(s), "INSERT INTO jobs (kind, params, state, scene_id, created_at) "
-                                    "VALUES (?1, ?2, 'queued', ?3, ?4)", -1, &st, NULL);
-        if (rc != SQLITE_OK) {
-                free(text);
-                return rsd_store_fail(s, rc);
-        }
-        sqlite3_bind_text(st, 1, kind, -1, SQLITE_STATIC);
-        sqlite3_bind_text(st, 2, text, -1, SQLITE_TRANSIENT);
-        if (scene_id > 0)
-                sqlite3_bind_int64(st, 3, scene_id);
-        else
-                sqlite3_bind_null(st, 3);
-        sqlite3_bind_text(st, 4, now, -1, SQLITE_TRANSIENT);
-        rc = sqlite3_step(st);
-        sqlite3_finalize(st);
+        int64_t id;
+        int r = insert_job(s, kind, text, false, scene_id, &id);
         free(text);
-        if (rc != SQLITE_DONE)
-                return rsd_store_fail(s, rc);
-        int64_t id = sqlite3_last_insert_rowid(rsd_store_db(s));
+        if (r < 0)
+                return r;
         int k = enqueue(j, id, find_kind(j, kind));
         if (k < 0) {
                 set_state(s, id, "failed", "too many queued jobs", NULL, false, true);
@@ -891,34 +901,18 @@ int rsd_jobs_external_begin(rsd_jobs *j, const char *kind, const cJSON *params, 
         if (j->n_ext >= MAX_EXTERNAL)
                 return -EBUSY;
         rsd_store *s = j->d->store;
-        char now[32];
-        now_iso(now, sizeof(now));
         char *text = params ? cJSON_PrintUnformatted(params) : strdup("{}");
         if (!text)
                 return -ENOMEM;
-        sqlite3_stmt *st;
-        int rc = sqlite3_prepare_v2(rsd_store_db(s), "INSERT INTO jobs (kind, params, state, scene_id, created_at, "
-                                    "started_at) VALUES (?1, ?2, 'running', ?3, ?4, ?4)", -1, &st, NULL);
-        if (rc != SQLITE_OK) {
+        int64_t id;
+        int r = insert_job(s, kind, text, true, scene_id, &id);
+        if (r < 0) {
                 free(text);
-                return rsd_store_fail(s, rc);
-        }
-        sqlite3_bind_text(st, 1, kind, -1, SQLITE_STATIC);
-        sqlite3_bind_text(st, 2, text, -1, SQLITE_TRANSIENT);
-        if (scene_id > 0)
-                sqlite3_bind_int64(st, 3, scene_id);
-        else
-                sqlite3_bind_null(st, 3);
-        sqlite3_bind_text(st, 4, now, -1, SQLITE_TRANSIENT);
-        rc = sqlite3_step(st);
-        sqlite3_finalize(st);
-        if (rc != SQLITE_DONE) {
-                free(text);
-                return rsd_store_fail(s, rc);
+                return r;
         }
         external_job *e = &j->ext[j->n_ext++];
         memset(e, 0, sizeof(*e));
-        e->id = sqlite3_last_insert_rowid(rsd_store_db(s));
+        e->id = id;
         snprintf(e->kind, sizeof(e->kind), "%s", kind);
         e->cancel = cancel;
         e->user = user;
