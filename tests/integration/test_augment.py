@@ -671,4 +671,4 @@ class Augment(rsdtest.RsdTestCase):
 
 
 if __name__ == "__main__":
-    rsdtest.main()
+    rsdtest.main(watchdog_s=float(os.environ.get("RSD_TEST_WATCHDOG_S", "230")))   # meson's timeout less 10 s

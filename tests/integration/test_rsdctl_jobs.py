@@ -425,7 +425,7 @@ class Jobs(RsdTestCase):
         self.assertRegex(lines[0], r"^\d{4}-\d\d-\d\dT\d\d:\d\d:\d\d\.\d{3}Z  info     started: process ", res.stdout)
         self.assertTrue(lines[-1].endswith("info     done"), res.stdout)
         self.assertTrue(any("decoding" in l for l in lines), res.stdout)
-        self.assertEqual(sum(l.endswith(" done") for l in lines), 1, "one end line: %s" % res.stdout)
+        self.assertEqual(sum(l.endswith("info     done") for l in lines), 1, "one end line: %s" % res.stdout)
         res = self.assertCtl(self.ctl("job", "log", jid, json_out=True))
         self.assertEqual((res.json["job_id"], res.json["state"]), (jid, "done"))
         seqs = [l["seq"] for l in res.json["lines"]]

@@ -270,4 +270,4 @@ class VaeTrain(rsdtest.RsdTestCase):
 
 
 if __name__ == "__main__":
-    rsdtest.main()
+    rsdtest.main(watchdog_s=float(os.environ.get("RSD_TEST_WATCHDOG_S", "390")))   # meson's timeout less 10 s
