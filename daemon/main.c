@@ -14,6 +14,7 @@
 #include "common/log.h"
 #include "common/util.h"
 #include "daemon/daemon.h"
+#include "daemon/device/usb/usb_camera.h"
 #include "daemon/jobs/jobs.h"
 #include "daemon/model/model_jobs.h"
 #include "daemon/augment/augment.h"
@@ -45,8 +46,12 @@ static void help(void) {
                "                           $XDG_RUNTIME_DIR/rsd.sock); a socket passed by systemd socket\n"
                "                           activation (LISTEN_FDS) takes precedence\n"
                "  --db PATH                the database (default: $STATE_DIRECTORY/rsd.db, else ./rsd.db)\n"
-               "  --camera sim|usb|auto    camera source (default auto: a connected D4xx, else an error;\n"
-               "                           rsdd never falls back to the simulator by itself)\n"
+               "  --camera sim|usb|auto    camera source: sim, the simulator; usb, the first connected\n"
+               "                           RealSense D415/D435/D435i/D455 over libusb (an error if none);\n"
+               "                           auto (default), the same: a connected D4xx, else an error, as\n"
+               "                           rsdd never falls back to the simulator by itself. The camera\n"
+               "                           needs the udev rule systemd/60-rsd.rules (group rsd); uvcvideo\n"
+               "                           is detached from it while rsdd holds it\n"
                "  --db-max-bytes BYTES     cap the database at BYTES; a recording that would grow it\n"
                "                           further fails as on a full disk (default: no cap)\n"
                "  --max-line BYTES         longest request line accepted (default 16777216)\n"
@@ -323,49 +328,20 @@ static void camera_on_event(rsd_camera *cam, rsd_camera_event ev, int err, void 
         rsd_daemon_status_changed(d);
 }
 
-/* Looks for a D4xx on USB, so that "auto" can say precisely what it found. */
-static int usb_find_d4xx(char *desc, size_t n) {
-        static const struct { uint16_t pid; const char *model; } known[] = {
-                {0x0ad3, "D415"}, {0x0b07, "D435"}, {0x0b3a, "D435i"}, {0x0b5c, "D455"},
-        };
-        libusb_context *ctx;
-        if (libusb_init(&ctx) < 0)
-                return -EIO;
-        libusb_device **list;
-        ssize_t cnt = libusb_get_device_list(ctx, &list);
-        int found = 0;
-        for (ssize_t i = 0; i < cnt && !found; i++) {
-                struct libusb_device_descriptor dd;
-                if (libusb_get_device_descriptor(list[i], &dd) < 0 || dd.idVendor != 0x8086)
-                        continue;
-                for (size_t j = 0; j < RSD_ARRAY_SIZE(known); j++)
-                        if (dd.idProduct == known[j].pid) {
-                                snprintf(desc, n, "%s (bus %d, device %d)", known[j].model,
-                                         libusb_get_bus_number(list[i]), libusb_get_device_address(list[i]));
-                                found = 1;
-                        }
-        }
-        if (cnt >= 0)
-                libusb_free_device_list(list, 1);
-        libusb_exit(ctx);
-        return found;
-}
-
 static int camera_open(rsd_daemon *d) {
         if (d->opt.camera == RSD_CAMERA_SIM) {
                 int k = rsd_sim_camera_new(d->loop, &d->opt.sim, &d->camera);
                 if (k < 0)
                         return log_error_errno(k, "cannot create the simulated camera: %m");
         } else {
-                char desc[128];
-                int found = usb_find_d4xx(desc, sizeof(desc));
-                if (found > 0)
-                        log_error("found a RealSense %s, but this rsdd has no USB camera driver yet; "
-                                  "run with --camera sim to use the simulator", desc);
-                else
-                        log_error("no RealSense D4xx camera found on USB (vendor 0x8086); connect one, or run "
-                                  "with --camera sim to use the simulator");
-                return -ENODEV;
+                /* usb and auto alike: the first D4xx that opens (daemon/device/usb/), else an error */
+                char err[512] = "";
+                int k = rsd_usb_camera_new(d->loop, NULL, NULL, &d->camera, err, sizeof(err));
+                if (k == -ENODEV && strncmp(err, "no RealSense", 12) == 0)
+                        return log_error_errno(k, "no RealSense D4xx camera found on USB (vendor 0x8086); connect "
+                                               "one, or run with --camera sim to use the simulator");
+                if (k < 0)
+                        return log_error_errno(k, "cannot use the RealSense camera: %s", err[0] ? err : strerror(-k));
         }
         rsd_camera_callbacks cb = {.on_frame = camera_on_frame, .on_event = camera_on_event, .user = d};
         rsd_camera_set_callbacks(d->camera, &cb);

@@ -16,9 +16,9 @@ rsdd_lib = static_library('rsdd-core',
   device_sources, consolidate_sources, import_sources, noise_sources, model_sources, nn_sources, vae_model_sources, vae_sources,
   schema_c,
   include_directories : inc,
-  dependencies : [rsd_common_dep, uv_dep, sqlite_dep, opencv_dep, openblas_dep, m_dep, thread_dep, import_deps])
+  dependencies : [rsd_common_dep, uv_dep, sqlite_dep, opencv_dep, openblas_dep, m_dep, thread_dep, import_deps, usb_dep])
 rsdd_dep = declare_dependency(link_with : rsdd_lib, include_directories : inc,
-  dependencies : [rsd_common_dep, uv_dep, sqlite_dep, openblas_dep, m_dep, thread_dep, import_deps])
+  dependencies : [rsd_common_dep, uv_dep, sqlite_dep, openblas_dep, m_dep, thread_dep, import_deps, usb_dep])
 
 rsdd = executable('rsdd', 'main.c',
   dependencies : [rsdd_dep, usb_dep],

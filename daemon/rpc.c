@@ -1,4 +1,5 @@
 #include "daemon/rpc.h"
+#include "daemon/device/usb/usb_camera.h"
 
 #include <errno.h>
 #include <math.h>
@@ -188,6 +189,35 @@ static int m_device_list(rsd_daemon *d, rsd_client *c, const cJSON *params, rsd_
         return 0;
 }
 
+static cJSON *uvc_stats_json(const rsd_uvc_stats *u) {
+        cJSON *o = cJSON_CreateObject(), *dr = NULL;
+        cJSON_AddNumberToObject(o, "transfers", (double)u->transfers);
+        cJSON_AddNumberToObject(o, "payloads", (double)u->payloads);
+        cJSON_AddNumberToObject(o, "frames", (double)u->frames);
+        cJSON_AddNumberToObject(o, "bytes", (double)u->bytes);
+        cJSON_AddNumberToObject(o, "lost", (double)u->lost);
+        cJSON_AddNumberToObject(o, "dropped", (double)rsd_uvc_stats_dropped(u));
+        dr = cJSON_AddObjectToObject(o, "dropped_by_reason");
+        for (int i = 0; i < _RSD_UVC_DROP_MAX; i++)
+                cJSON_AddNumberToObject(dr, rsd_uvc_drop_to_string((rsd_uvc_drop)i), (double)u->drops[i]);
+        return o;
+}
+
+/* The USB driver's counters of the current or last stream (device.info "stream"). */
+static cJSON *usb_stats_json(const rsd_usb_camera_stats *st) {
+        cJSON *o = cJSON_CreateObject();
+        cJSON_AddItemToObject(o, "depth", uvc_stats_json(&st->depth));
+        cJSON_AddItemToObject(o, "color", uvc_stats_json(&st->color));
+        const struct { const char *k; uint64_t v; } n[] = {
+                {"delivered", st->delivered}, {"color_unpaired", st->color_unpaired}, {"stalls", st->stalls},
+                {"recoveries", st->recoveries}, {"timeouts", st->timeouts}, {"overflows", st->overflows},
+                {"transfer_errors", st->xfer_errors}, {"attaches", st->attaches}, {"detaches", st->detaches},
+        };
+        for (size_t i = 0; i < RSD_ARRAY_SIZE(n); i++)
+                cJSON_AddNumberToObject(o, n[i].k, (double)n[i].v);
+        return o;
+}
+
 static int m_device_info(rsd_daemon *d, rsd_client *c, const cJSON *params, rsd_reply *r) {
         const char *serial;
         if (rsd_rpc_param_str(r, params, "serial", 64, &serial) < 0)
@@ -240,6 +270,9 @@ static int m_device_info(rsd_daemon *d, rsd_client *c, const cJSON *params, rsd_
                 cJSON_AddNumberToObject(co, "exposure_us", ctl.exposure_us);
                 cJSON_AddNumberToObject(co, "gain", ctl.gain);
         }
+        rsd_usb_camera_stats st;
+        if (rsd_camera_is_usb(cam) && rsd_usb_camera_get_stats(cam, &st) == 0)
+                cJSON_AddItemToObject(o, "stream", usb_stats_json(&st));
         return 0;
 }
 

@@ -7,6 +7,7 @@ test_env.set('UBSAN_OPTIONS', 'halt_on_error=1:print_stacktrace=1')
 # themselves there, to keep the suite's time (see tests/integration/test_hidden_effects.py).
 test_env.set('RSD_SANITIZED', get_option('b_sanitize') == 'none' ? '0' : '1')
 
+subdir('usbemu')
 subdir('unit')
 subdir('integration')
 subdir('systemd')

@@ -298,6 +298,22 @@ static int build_reference(rsd_recorder *r) {
 
 static void recorder_take_frame(rsd_recorder *r, const rsd_frame *f);
 
+/* Queues the held colour frames, scored against the reference if there is one now. */
+static void flush_held(rsd_recorder *r, bool scored) {
+        int n = r->n_held;
+        r->n_held = 0;
+        for (int i = 0; i < n; i++) {
+                if (r->finished) {   /* a queueing failure ended it */
+                        job_free(r->held[i]);
+                        r->in_flight--;
+                        continue;
+                }
+                if (scored)
+                        score(r, r->held[i]);
+                queue_job(r, r->held[i]);
+        }
+}
+
 void rsd_recorder_on_frame(rsd_daemon *d, const rsd_frame *f) {
         rsd_recorder *r = d->recorder;
         if (!r || r->finished || r->draining || r->accepted >= r->total)
@@ -344,27 +360,18 @@ static void recorder_take_frame(rsd_recorder *r, const rsd_frame *f) {
                 d->camera->ops->stop(d->camera);   /* enough frames; the rest is encoding */
 
         if (!f->color) {
+                /* Frames are stored in index order: colour frames held for the reference
+                 * must not wait behind this one, or storing stops (a colour stream that
+                 * drops out before three frames). They go on unscored. */
+                flush_held(r, false);
                 queue_job(r, j);
         } else if (r->ref) {
                 score(r, j);
                 queue_job(r, j);
         } else {
                 r->held[r->n_held++] = j;
-                if (r->n_held == PREVIEW_REF_FRAMES || r->accepted >= r->total) {
-                        bool have_ref = r->n_held == PREVIEW_REF_FRAMES && build_reference(r) == 0;
-                        int n = r->n_held;
-                        r->n_held = 0;
-                        for (int i = 0; i < n; i++) {
-                                if (r->finished) {   /* a queueing failure ended it */
-                                        job_free(r->held[i]);
-                                        r->in_flight--;
-                                        continue;
-                                }
-                                if (have_ref)
-                                        score(r, r->held[i]);
-                                queue_job(r, r->held[i]);
-                        }
-                }
+                if (r->n_held == PREVIEW_REF_FRAMES || r->accepted >= r->total)
+                        flush_held(r, r->n_held == PREVIEW_REF_FRAMES && build_reference(r) == 0);
         }
 }
 

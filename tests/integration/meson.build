@@ -18,6 +18,7 @@ integration_tests = [
   ['test_noise_model', 400],
   ['test_vae_train', 400],
   ['test_augment', 240],
+  ['test_usb_camera', 300],
 ]
 
 # tests/meson.build's test_env sets RSD_BUILD_DIR, RSD_SOURCE_DIR and the sanitizer options.
