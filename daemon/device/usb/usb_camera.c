@@ -395,6 +395,10 @@ static void describe_open_error(ucam *c, int r, const char *what) {
                         "uvcvideo from it (/sys/bus/usb/drivers/uvcvideo/unbind), and check the udev rule "
                         "systemd/60-rsd.rules", model_name(c), c->dinfo.bus, c->dinfo.address, what,
                         c->opt.detach_kernel_driver ? "" : " (automatic detaching is off)");
+        else if (r == -EBADFD)
+                set_err(c, "cannot open the RealSense %s (bus %03u, device %03u) %s: the event loop cannot watch its "
+                        "file descriptor (not a usbfs device node?)", model_name(c), c->dinfo.bus, c->dinfo.address,
+                        what);
         else
                 set_err(c, "cannot open the RealSense %s (bus %03u, device %03u) %s: %s", model_name(c), c->dinfo.bus,
                         c->dinfo.address, what, strerror(-r));

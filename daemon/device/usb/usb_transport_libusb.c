@@ -35,6 +35,7 @@ struct lu_transport {
         libusb_context *ctx;
         lu_poll *polls;
         int open_handles;            /* uv handles not yet closed */
+        bool poll_failed;            /* a descriptor libusb gave could not be watched by the loop */
         bool freeing;
         bool own_timeouts;           /* libusb's timeouts need a uv timer */
         uv_timer_t timer;
@@ -121,10 +122,11 @@ static void on_pollfd_added(int fd, short events, void *user) {
                         return;
                 }
         p = calloc(1, sizeof(*p));
-        if (!p)
-                return;
-        if (uv_poll_init(t->t.loop, &p->poll, fd) < 0) {
+        if (!p || uv_poll_init(t->t.loop, &p->poll, fd) < 0) {
+                /* No way to report from a notifier: the open that made the descriptor fails
+                 * instead (a transfer on it would never be seen to complete). */
                 free(p);
+                t->poll_failed = true;
                 return;
         }
         p->fd = fd;
@@ -230,6 +232,12 @@ static int lu_open(rsd_usb_transport *t, rsd_usb_device *d, bool detach, rsd_usb
 
         if (r < 0)
                 return lu_errno(r);
+        lu_transport *lt = (lu_transport *) t;
+        if (lt->poll_failed) {
+                lt->poll_failed = false;
+                libusb_close(h);
+                return -EBADFD;      /* the loop cannot watch the device's descriptor */
+        }
         if (detach)
                 (void) libusb_set_auto_detach_kernel_driver(h, 1);   /* NOT_SUPPORTED off Linux */
         *ret = (rsd_usb_handle *) h;
