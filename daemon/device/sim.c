@@ -31,6 +31,7 @@ typedef enum sim_state {
 } sim_state;
 
 typedef struct sim_job sim_job;
+typedef struct sim_frame_job sim_frame_job;
 
 typedef struct rsd_sim_camera {
         rsd_camera cam;             /* first: rsd_camera * ↔ rsd_sim_camera * */
@@ -55,6 +56,9 @@ typedef struct rsd_sim_camera {
         bool spent[RSD_SIM_MAX_DISTURBANCES];   /* one-shot faults that have fired */
 
         sim_job *job;               /* render in flight; streaming never overlaps it */
+        sim_frame_job *frame;       /* a frame being made on the threadpool (at most one): a
+                                     * render is installed only when none is */
+        bool frame_due;             /* the timer fired meanwhile: the next frame follows it */
         rsd_sim_scene *scene;       /* read by a job, so replaced only when none runs */
         uint32_t scene_index;       /* of scene */
         bool have_recording;
@@ -556,7 +560,7 @@ static void sim_job_done(uv_work_t *req, int status) {
         free(j);
 
         if (s->closing) {
-                if (s->open_handles == 0)
+                if (s->open_handles == 0 && !s->frame)
                         sim_free(s);
                 return;
         }
@@ -596,6 +600,19 @@ static int sim_queue_job(rsd_sim_camera *s) {
         return 0;
 }
 
+/* A start() that waited for a frame in flight goes on: stream, or render first. */
+static void sim_after_stop(rsd_sim_camera *s) {
+        int r = 0;
+        if (sim_render_ready(s, s->want_index, &s->want_mode))
+                sim_begin_stream(s);
+        else
+                r = sim_queue_job(s);
+        if (r < 0) {
+                s->state = SIM_IDLE;
+                sim_emit(s, RSD_CAMERA_STREAM_ERROR, r);
+        }
+}
+
 static int sim_start(rsd_camera *cam, const rsd_camera_mode *mode) {
         rsd_sim_camera *s = sim_from(cam);
         rsd_camera_mode m = mode ? *mode : s->default_mode;
@@ -613,7 +630,9 @@ static int sim_start(rsd_camera *cam, const rsd_camera_mode *mode) {
         s->want_mode = m;
         s->want_index = s->opt.scene_per_recording ? s->opt.scene_index + (uint32_t) s->n_recordings
                                                    : s->opt.scene_index;
-        if (sim_render_ready(s, s->want_index, &m) && !s->job) {
+        if (s->frame) {
+                s->state = SIM_STARTING;     /* a frame of the last stream is being made: after it */
+        } else if (sim_render_ready(s, s->want_index, &m) && !s->job) {
                 sim_begin_stream(s);
         } else if (!s->job) {
                 r = sim_queue_job(s);
@@ -734,15 +753,84 @@ static int sim_produce(rsd_sim_camera *s, uint64_t k, uint32_t *ret_flags) {
         return 0;
 }
 
+/* A frame is synthesised on the threadpool, not the loop: at 848x480 the noise and colour
+ * of one frame take ~15 ms, half the loop's time at 30 fps (a real camera costs the loop
+ * almost nothing). It writes s->depth/s->color, which nothing else touches meanwhile. */
+struct sim_frame_job {
+        uv_work_t req;
+        rsd_sim_camera *s;
+        uint64_t k, gen;
+        uint32_t flags;
+        int r;
+};
+
+static void sim_frame_work(uv_work_t *req) {
+        sim_frame_job *j = req->data;
+        j->r = sim_produce(j->s, j->k, &j->flags);
+}
+
+static void sim_after_stop(rsd_sim_camera *s);
+
+static void sim_frame_done(uv_work_t *req, int status) {
+        sim_frame_job *j = req->data;
+        rsd_sim_camera *s = j->s;
+        uint64_t k = j->k, gen = j->gen;
+        uint32_t flags = j->flags;
+        int r = status < 0 ? status : j->r;
+
+        free(j);
+        s->frame = NULL;
+        bool due = s->frame_due;
+        s->frame_due = false;
+        if (s->closing) {
+                if (s->open_handles == 0 && !s->job)
+                        sim_free(s);
+                return;
+        }
+        if (s->state == SIM_STARTING && !s->job) {
+                sim_after_stop(s);      /* a start() waited for this frame */
+                return;
+        }
+        if (s->state == SIM_STREAMING && s->gen == gen) {   /* else stopped or restarted: not delivered */
+                if (r < 0) {
+                        sim_stop(&s->cam);
+                        sim_emit(s, RSD_CAMERA_STREAM_ERROR, r);
+                        return;
+                }
+                rsd_frame frame = {
+                        .sequence = k,
+                        .timestamp_ms = (double) (k + 1) * s->period_ms,   /* device time since start() */
+                        .width = s->mode.width,
+                        .height = s->mode.height,
+                        .depth = s->depth,
+                        .color = s->color,
+                        .flags = flags,
+                };
+                if (s->cam.cb.on_frame)
+                        s->cam.cb.on_frame(&s->cam, &frame, s->cam.cb.user);
+        }
+        /* the callback may have stopped, restarted or destroyed us; a frame due meanwhile
+         * (of this stream or a new one) is made now */
+        if (due && !s->closing && s->state == SIM_STREAMING && !s->frame) {
+                uv_timer_stop(&s->frame_timer);
+                on_frame_timer(&s->frame_timer);
+        }
+}
+
 static void on_frame_timer(uv_timer_t *t) {
         rsd_sim_camera *s = t->data;
         uint64_t k = s->next_frame, gen = s->gen;
-        uint32_t flags;
         double now;
-        int f, r;
+        int f;
 
         if (s->closing || s->state != SIM_STREAMING)
                 return;
+        if (s->frame) {
+                /* the previous frame is still being made: this one follows it (frames are
+                 * late, as from the loop before, not lost; max_lag_ms still applies) */
+                s->frame_due = true;
+                return;
+        }
         /* a timer re-armed with delay 0 runs in the same pass, on the loop's cached time;
          * lag and the next delay need the real one */
         uv_update_time(s->cam.loop);
@@ -775,29 +863,16 @@ static void on_frame_timer(uv_timer_t *t) {
                 return;
         }
 
-        r = sim_produce(s, k, &flags);
-        if (r < 0) {
+        sim_frame_job *j = calloc(1, sizeof(*j));
+        if (!j || (j->s = s, j->k = k, j->gen = gen, j->req.data = j,
+                   uv_queue_work(s->cam.loop, &j->req, sim_frame_work, sim_frame_done)) < 0) {
+                free(j);
                 sim_stop(&s->cam);
-                sim_emit(s, RSD_CAMERA_STREAM_ERROR, r);
+                sim_emit(s, RSD_CAMERA_STREAM_ERROR, -ENOMEM);
                 return;
         }
-
-        rsd_frame frame = {
-                .sequence = k,
-                .timestamp_ms = (double) (k + 1) * s->period_ms,   /* device time since start() */
-                .width = s->mode.width,
-                .height = s->mode.height,
-                .depth = s->depth,
-                .color = s->color,
-                .flags = flags,
-        };
-        if (s->cam.cb.on_frame)
-                s->cam.cb.on_frame(&s->cam, &frame, s->cam.cb.user);
-
-        /* the callback may have stopped, restarted or destroyed us */
-        if (s->closing || s->state != SIM_STREAMING || s->gen != gen)
-                return;
-        sim_arm(s);
+        s->frame = j;
+        sim_arm(s);     /* paced from the stream's start, not from when frames are done */
 }
 
 static void sim_free(rsd_sim_camera *s) {
@@ -815,8 +890,8 @@ static void sim_free(rsd_sim_camera *s) {
 static void on_handle_closed(uv_handle_t *h) {
         rsd_sim_camera *s = h->data;
 
-        /* a render in flight frees us when it returns */
-        if (--s->open_handles == 0 && !s->job)
+        /* a render or a frame in flight frees us when it returns */
+        if (--s->open_handles == 0 && !s->job && !s->frame)
                 sim_free(s);
 }
 
