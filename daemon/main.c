@@ -16,6 +16,7 @@
 #include "daemon/daemon.h"
 #include "daemon/device/usb/usb_camera.h"
 #include "daemon/jobs/jobs.h"
+#include "daemon/store/checkpoint.h"
 #include "daemon/model/model_jobs.h"
 #include "daemon/augment/augment.h"
 #include "daemon/nn/nn.h"
@@ -31,6 +32,7 @@ typedef struct rsd_main {
         uv_signal_t sigterm, sigint;
         uv_timer_t watchdog;
         bool watchdog_on;
+        rsd_store_checkpointer *checkpointer;
 } rsd_main;
 
 static void help(void) {
@@ -387,6 +389,8 @@ static void shutdown_daemon(rsd_main *m, const char *why) {
         uv_close((uv_handle_t *)&m->sigint, on_handle_closed);
         if (m->watchdog_on)
                 uv_close((uv_handle_t *)&m->watchdog, on_handle_closed);
+        rsd_store_checkpointer_stop(m->checkpointer);
+        m->checkpointer = NULL;
         /* The loop now runs until pending encodes and closes finish. */
 }
 
@@ -465,6 +469,8 @@ int main(int argc, char **argv) {
         log_info("database %s (schema version %d)", d->db_path, rsd_store_schema_version(d->store));
         if (d->opt.db_max_bytes && (k = rsd_store_set_max_bytes(d->store, d->opt.db_max_bytes)) < 0)
                 log_warning_errno(k, "cannot cap the database size: %m, ignoring");
+        if ((k = rsd_store_checkpointer_start(d->loop, d->store, 1000, &m.checkpointer)) < 0)
+                log_warning_errno(k, "cannot checkpoint the database off the loop: %m; the loop's own commits do it");
         k = rsd_store_recover(d->store);
         if (k > 0)
                 log_warning("%d scene(s) were interrupted by an earlier stop and are now marked failed", k);
@@ -531,6 +537,7 @@ out:
                 rsd_jobs_free(d->jobs);
                 rsd_augment_free(d->augment);
                 d->augment = NULL;
+                rsd_store_checkpointer_stop(m.checkpointer);
                 uv_run(d->loop, UV_RUN_DEFAULT);
         }
         rsd_store_close(d->store);

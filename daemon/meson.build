@@ -9,7 +9,7 @@ subdir('vae')
 # Everything of rsdd but main(), so unit tests link the same code.
 rsdd_lib = static_library('rsdd-core',
   'daemon.c', 'server.c', 'rpc.c', 'notify.c',
-  'store/store.c',
+  'store/store.c', 'store/checkpoint.c',
   'scene/recorder.c', 'scene/process.c', 'scene/import.c', 'scene/render.c',
   'jobs/jobs.c', 'augment/augment.c',
   'image/image.cpp',
