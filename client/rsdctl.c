@@ -52,6 +52,8 @@ int64_t arg_size = -1, arg_epochs = -1, arg_patience = -1, arg_batch = -1, arg_s
 const char *arg_kind = NULL, *arg_name = NULL, *arg_config = NULL;
 const char *arg_generator = NULL, *arg_out = NULL, *arg_files_format = NULL;
 int64_t arg_per_scene = -1;
+static int arg_emitter = -1;                            /* device set: -1 not given */
+static int64_t arg_laser_power = -1, arg_exposure = -1, arg_gain = -1;
 bool arg_follow = false;
 
 static const char *arg_socket = NULL;
@@ -347,6 +349,10 @@ enum {
         ARG_OUT,
         ARG_FILES_FORMAT,
         ARG_FOLLOW,
+        ARG_EMITTER,
+        ARG_LASER_POWER,
+        ARG_EXPOSURE,
+        ARG_GAIN,
 };
 
 typedef struct option_def {
@@ -433,6 +439,13 @@ static const option_def export_options[] = {
 static const option_def job_list_options[] = {
         { "state", 0, required_argument, ARG_JOB_STATE, "STATE",
           "Only jobs in STATE: queued, running, done,\nfailed or cancelled" },
+};
+
+static const option_def device_set_options[] = {
+        { "emitter", 0, required_argument, ARG_EMITTER, "on|off", "The IR projector" },
+        { "laser-power", 0, required_argument, ARG_LASER_POWER, "MW", "Its power in mW (D435: 0..360, steps of 30)" },
+        { "exposure", 0, required_argument, ARG_EXPOSURE, "US", "Depth exposure in microseconds (1..200000)" },
+        { "gain", 0, required_argument, ARG_GAIN, "G", "Depth gain (16..248)" },
 };
 
 static const option_def job_log_options[] = {
@@ -525,6 +538,7 @@ static const option_def augment_run_options[] = {
 static int verb_status(int argc, char **argv);
 static int verb_device_list(int argc, char **argv);
 static int verb_device_info(int argc, char **argv);
+static int verb_device_set(int argc, char **argv);
 static int verb_monitor(int argc, char **argv);
 static int verb_help(int argc, char **argv);
 
@@ -567,6 +581,16 @@ static const verb verbs[] = {
                         "Shows everything known about the camera with serial SERIAL (default: the daemon's\n"
                         "camera): firmware, driver and USB port, baseline and depth scale, the modes it offers\n"
                         "with the intrinsics of each resolution, and the controls in effect.\n",
+        },
+        {
+                .name = "device set", .run = verb_device_set, .min_args = 0, .max_args = 0,
+                .args = "",
+                .summary = "Set the camera's emitter, laser power, exposure or gain",
+                .description =
+                        "Sets the controls given, between recordings (a scene records the setting it was made\n"
+                        "with: 'scene show'), and prints the controls then in effect. The simulator keeps and\n"
+                        "records them but its noise does not follow them.\n",
+                OPTIONS(device_set_options),
         },
         {
                 .name = "scene record", .run = verb_scene_record, .min_args = 0, .max_args = 0,
@@ -1392,6 +1416,23 @@ static int handle_option(int c, const char *vn) {
         case ARG_FOLLOW:
                 arg_follow = true;
                 return 0;
+        case ARG_EMITTER:
+                if (strcmp(optarg, "on") && strcmp(optarg, "off"))
+                        return usage_error(vn, "invalid --emitter '%s' (expected on or off)", optarg);
+                arg_emitter = strcmp(optarg, "on") == 0;
+                return 0;
+        case ARG_LASER_POWER:
+                if (parse_int(optarg, 0, 65535, &arg_laser_power) < 0)
+                        return usage_error(vn, "invalid --laser-power '%s' (expected mW, 0..65535)", optarg);
+                return 0;
+        case ARG_EXPOSURE:
+                if (parse_int(optarg, 1, 10000000, &arg_exposure) < 0)
+                        return usage_error(vn, "invalid --exposure '%s' (expected microseconds, >= 1)", optarg);
+                return 0;
+        case ARG_GAIN:
+                if (parse_int(optarg, 0, 65535, &arg_gain) < 0)
+                        return usage_error(vn, "invalid --gain '%s' (expected 0..65535)", optarg);
+                return 0;
         case ARG_FILES_FORMAT:
                 if (strcmp(optarg, "png") && strcmp(optarg, "npy"))
                         return usage_error(vn, "invalid --format '%s' (expected png or npy)", optarg);
@@ -1718,6 +1759,43 @@ static int print_modes(const cJSON *info) {
 finish:
         free(done);
         table_free(t);
+        return r;
+}
+
+static int verb_device_set(_unused_ int argc, _unused_ char **argv) {
+        if (arg_emitter < 0 && arg_laser_power < 0 && arg_exposure < 0 && arg_gain < 0)
+                return usage_error("device set", "give at least one of --emitter, --laser-power, --exposure, --gain");
+        cJSON *p = cJSON_CreateObject();
+        if (!p)
+                return oom();
+        if (arg_emitter >= 0)
+                cJSON_AddBoolToObject(p, "emitter_on", arg_emitter);
+        const struct { const char *k; int64_t v; } n[] = {
+                {"laser_power_mw", arg_laser_power}, {"exposure_us", arg_exposure}, {"gain", arg_gain},
+        };
+        for (size_t i = 0; i < RSD_ARRAY_SIZE(n); i++)
+                if (n[i].v >= 0)
+                        cJSON_AddNumberToObject(p, n[i].k, (double)n[i].v);
+        rpc_client *c = NULL;
+        rpc_msg *m = NULL;
+        int r = connect_daemon(&c, false);
+        if (r != EXIT_OK) {
+                cJSON_Delete(p);
+                return r;
+        }
+        r = rpc_call(c, "device.set_controls", p, &m);
+        if (r != 0) {
+                r = call_failed(c, r);
+        } else if (arg_json) {
+                print_json(m->result);
+        } else {
+                const cJSON *co = cJSON_GetObjectItemCaseSensitive(m->result, "controls");
+                printf("emitter %s, laser power %" PRId64 " mW, exposure %" PRId64 " us, gain %" PRId64 "\n",
+                       cJSON_IsTrue(cJSON_GetObjectItemCaseSensitive(co, "emitter_on")) ? "on" : "off",
+                       json_int(co, "laser_power_mw", 0), json_int(co, "exposure_us", 0), json_int(co, "gain", 0));
+        }
+        rpc_msg_free(m);
+        rpc_client_free(c);
         return r;
 }
 

@@ -276,6 +276,57 @@ static int m_device_info(rsd_daemon *d, rsd_client *c, const cJSON *params, rsd_
         return 0;
 }
 
+static int m_device_set_controls(rsd_daemon *d, rsd_client *c, const cJSON *params, rsd_reply *r) {
+        rsd_camera_controls w = {0};
+        int64_t laser, exposure, gain;
+        bool emitter;
+        unsigned mask = 0;
+        if (rsd_rpc_param_bool(r, params, "emitter_on", false, &emitter) < 0 ||
+            rsd_rpc_param_int(r, params, "laser_power_mw", false, -1, 0, 65535, &laser) < 0 ||
+            rsd_rpc_param_int(r, params, "exposure_us", false, -1, 1, 10000000, &exposure) < 0 ||
+            rsd_rpc_param_int(r, params, "gain", false, -1, 0, 65535, &gain) < 0)
+                return r->error_code;
+        if (cJSON_GetObjectItemCaseSensitive(params, "emitter_on"))
+                mask |= RSD_CAMERA_CTL_EMITTER, w.emitter_on = emitter;
+        if (laser >= 0)
+                mask |= RSD_CAMERA_CTL_LASER_POWER, w.laser_power_mw = (int)laser;
+        if (exposure >= 0)
+                mask |= RSD_CAMERA_CTL_EXPOSURE, w.exposure_us = (int)exposure;
+        if (gain >= 0)
+                mask |= RSD_CAMERA_CTL_GAIN, w.gain = (int)gain;
+        if (!mask)
+                return rsd_reply_error(r, RSD_RPC_INVALID_PARAMS, "give at least one of emitter_on, laser_power_mw, "
+                                       "exposure_us, gain");
+        rsd_camera *cam = d->camera;
+        if (!cam || !cam->ops->is_attached(cam))
+                return rsd_reply_error(r, RSD_RPC_NO_CAMERA, "no camera is attached");
+        if (!cam->ops->set_controls)
+                return rsd_reply_error(r, RSD_RPC_INVALID_STATE, "this camera source has no controls to set");
+        if (d->recorder)
+                return rsd_reply_error(r, RSD_RPC_BUSY, "a recording is running: a scene records one setting, so "
+                                       "set the controls between recordings");
+        int k = cam->ops->set_controls(cam, &w, mask);
+        if (k == -ERANGE)
+                return rsd_reply_error(r, RSD_RPC_INVALID_PARAMS, "the camera refuses a value (ranges on a D435: "
+                                       "laser_power_mw 0..360 in steps of 30, exposure_us 1..200000, gain 16..248)");
+        if (k == -EBUSY)
+                return rsd_reply_error(r, RSD_RPC_BUSY, "the camera is streaming");
+        if (k == -ENODEV)
+                return rsd_reply_error(r, RSD_RPC_NO_CAMERA, "the camera went away");
+        if (k < 0)
+                return rsd_reply_error(r, RSD_RPC_INVALID_STATE, "cannot set the controls: %s", strerror(-k));
+        rsd_camera_controls ctl;
+        if (cam->ops->get_controls(cam, &ctl) < 0)
+                return rsd_reply_error(r, RSD_RPC_NO_CAMERA, "cannot read the controls back");
+        r->result = cJSON_CreateObject();
+        cJSON *co = cJSON_AddObjectToObject(r->result, "controls");
+        cJSON_AddBoolToObject(co, "emitter_on", ctl.emitter_on);
+        cJSON_AddNumberToObject(co, "laser_power_mw", ctl.laser_power_mw);
+        cJSON_AddNumberToObject(co, "exposure_us", ctl.exposure_us);
+        cJSON_AddNumberToObject(co, "gain", ctl.gain);
+        return 0;
+}
+
 static int m_scene_record(rsd_daemon *d, rsd_client *c, const cJSON *params, rsd_reply *r) {
         int64_t frames, w, h, fps;
         const char *label;
@@ -1020,6 +1071,7 @@ static const rsd_method methods[] = {
         {"daemon.status",    m_daemon_status,    {NULL}},
         {"device.list",      m_device_list,      {NULL}},
         {"device.info",      m_device_info,      {"serial"}},
+        {"device.set_controls", m_device_set_controls, {"emitter_on", "laser_power_mw", "exposure_us", "gain"}},
         {"scene.record",     m_scene_record,     {"frames", "label", "width", "height", "fps"}},
         {"scene.cancel",     m_scene_cancel,     {"id"}},
         {"scene.list",       m_scene_list,       {"label", "state", "limit", "offset"}},

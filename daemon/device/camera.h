@@ -36,6 +36,13 @@ typedef struct rsd_camera_info {
         bool calibration_default; /* intrinsics/baseline are per-model defaults, not read from the unit */
 } rsd_camera_info;
 
+enum {
+        RSD_CAMERA_CTL_EMITTER = 1u << 0,
+        RSD_CAMERA_CTL_LASER_POWER = 1u << 1,
+        RSD_CAMERA_CTL_EXPOSURE = 1u << 2,
+        RSD_CAMERA_CTL_GAIN = 1u << 3,
+};
+
 /* Camera controls in effect, recorded with each scene since the noise depends on them. */
 typedef struct rsd_camera_controls {
         bool emitter_on;
@@ -79,6 +86,10 @@ typedef struct rsd_camera_ops {
         int (*get_default_mode)(rsd_camera *cam, rsd_camera_mode *ret);
         int (*get_intrinsics)(rsd_camera *cam, const rsd_camera_mode *mode, rsd_intrinsics *ret);
         int (*get_controls)(rsd_camera *cam, rsd_camera_controls *ret);
+        /* Sets the controls whose RSD_CAMERA_CTL_* bit is in mask (NULL: the source has
+         * none to set). -ENODEV not attached, -ERANGE a value the device refuses, -EBUSY
+         * while streaming (a scene records one setting). */
+        int (*set_controls)(rsd_camera *cam, const rsd_camera_controls *want, unsigned mask);
         /* -ENODEV when not attached, -EBUSY when already streaming, -EINVAL for a mode
          * the device does not offer. */
         int (*start)(rsd_camera *cam, const rsd_camera_mode *mode);

@@ -71,6 +71,7 @@ typedef struct rsd_sim_camera {
         rsd_noise_camera noise_cam;
         float *noise_clean;
         rsd_pixel_features *noise_feat;
+        rsd_camera_controls controls;
         uint16_t *depth;            /* frame buffers, buf_n pixels */
         uint8_t *color;
         size_t buf_n;
@@ -371,13 +372,31 @@ static int sim_get_intrinsics(rsd_camera *cam, const rsd_camera_mode *mode, rsd_
 }
 
 static int sim_get_controls(rsd_camera *cam, rsd_camera_controls *ret) {
-        (void) cam;
-        *ret = (rsd_camera_controls) {
-                .emitter_on = true,
-                .laser_power_mw = 150,
-                .exposure_us = 8500,
-                .gain = 16,
-        };
+        *ret = sim_from(cam)->controls;
+        return 0;
+}
+
+/* Kept and recorded with scenes, in the D435's ranges (laser 0..360 mW in steps of 30,
+ * exposure 1..200000 us, gain 16..248); the simulated noise does not follow them. */
+static int sim_set_controls(rsd_camera *cam, const rsd_camera_controls *w, unsigned mask) {
+        rsd_sim_camera *s = sim_from(cam);
+        if (!s->attached)
+                return -ENODEV;
+        if (s->state != SIM_IDLE)
+                return -EBUSY;
+        if (((mask & RSD_CAMERA_CTL_LASER_POWER) &&
+             (w->laser_power_mw < 0 || w->laser_power_mw > 360 || w->laser_power_mw % 30)) ||
+            ((mask & RSD_CAMERA_CTL_EXPOSURE) && (w->exposure_us < 1 || w->exposure_us > 200000)) ||
+            ((mask & RSD_CAMERA_CTL_GAIN) && (w->gain < 16 || w->gain > 248)))
+                return -ERANGE;
+        if (mask & RSD_CAMERA_CTL_EMITTER)
+                s->controls.emitter_on = w->emitter_on;
+        if (mask & RSD_CAMERA_CTL_LASER_POWER)
+                s->controls.laser_power_mw = w->laser_power_mw;
+        if (mask & RSD_CAMERA_CTL_EXPOSURE)
+                s->controls.exposure_us = w->exposure_us;
+        if (mask & RSD_CAMERA_CTL_GAIN)
+                s->controls.gain = w->gain;
         return 0;
 }
 
@@ -915,6 +934,7 @@ static const rsd_camera_ops sim_ops = {
         .get_default_mode = sim_get_default_mode,
         .get_intrinsics = sim_get_intrinsics,
         .get_controls = sim_get_controls,
+        .set_controls = sim_set_controls,
         .start = sim_start,
         .stop = sim_stop,
         .is_attached = sim_is_attached,
@@ -945,6 +965,7 @@ int rsd_sim_camera_new(uv_loop_t *loop, const rsd_sim_options *o, rsd_camera **r
         s->opt = *o;
         s->model = model;
         s->attached = true;
+        s->controls = (rsd_camera_controls) {.emitter_on = true, .laser_power_mw = 150, .exposure_us = 8500, .gain = 16};
         snprintf(s->serial, sizeof(s->serial), "SIM%09llu",
                  (unsigned long long) (rsd_hash64(o->seed ^ 0x5e71a1ull) % 1000000000ull));
 

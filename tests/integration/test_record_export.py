@@ -14,7 +14,7 @@ import tempfile
 import unittest
 
 import rsdtest
-from rsdtest import (W, H, FPS, NOT_FOUND, INVALID_PARAMS, UNSUPPORTED_MODE, ISO8601_RE,
+from rsdtest import (W, H, FPS, NOT_FOUND, INVALID_PARAMS, UNSUPPORTED_MODE, BUSY, ISO8601_RE,
                      Daemon, RsdTestCase, db_frames, db_frame_blobs, db_frame_count, db_query,
                      db_scene, decode_color_png, decode_depth_png, attachment_array)
 
@@ -415,7 +415,34 @@ class Devices(RsdTestCase):
         self.assertCallFails(c, "scene.record", {"frames": 1, "width": W, "height": H, "fps": 7},
                              UNSUPPORTED_MODE)
         self.assertEqual(c.call("scene.list")["total"], 0, "a rejected mode left a scene behind")
+        self.check_controls(d, c)
         return info, i
+
+    def check_controls(self, d, c):
+        """device.set_controls / rsdctl device set: the values read back, recorded with the
+        next scene; bad values and a recording in progress refused."""
+        res = self.assertCtl(d.rsdctl("device", "set", "--laser-power", 210, "--exposure", 12000, json_out=True))
+        self.assertEqual((res.json["controls"]["laser_power_mw"], res.json["controls"]["exposure_us"]), (210, 12000))
+        out = self.assertCtl(d.rsdctl("device", "set", "--emitter", "off", "--gain", 32))
+        self.assertIn("emitter off, laser power 210 mW, exposure 12000 us, gain 32", out.stdout)
+        self.assertEqual(c.call("device.info")["controls"],
+                         {"emitter_on": False, "laser_power_mw": 210, "exposure_us": 12000, "gain": 32})
+        for bad, param in [({}, None), ({"laser_power_mw": 215}, None), ({"gain": 1}, None),
+                           ({"exposure_us": 0}, "exposure_us"), ({"emitter_on": 1}, "emitter_on"), ({"bogus": 1}, "bogus")]:
+            self.assertCallFails(c, "device.set_controls", bad, INVALID_PARAMS, param=param)
+        bad = d.rsdctl("device", "set")
+        self.assertEqual(bad.rc, 3, bad)
+        self.assertEqual(d.rsdctl("device", "set", "--emitter", "maybe").rc, 3)
+        # recorded with the scene; refused while it records
+        c.call("events.subscribe", {"topics": ["scene"]})
+        sid = c.call("scene.record", {"frames": 20})["scene_id"]
+        self.assertCallFails(c, "device.set_controls", {"gain": 16}, BUSY)
+        c.collect_until(lambda m: m.get("method") == "scene.state" and m["params"]["scene_id"] == sid
+                        and m["params"]["state"] != "recording", 60)
+        self.assertEqual(c.call("scene.get", {"id": sid})["controls"],
+                         {"emitter_on": False, "laser_power_mw": 210, "exposure_us": 12000, "gain": 32})
+        c.call("scene.delete", {"id": sid})
+        c.call("device.set_controls", {"emitter_on": True, "laser_power_mw": 150, "exposure_us": 8500, "gain": 16})
 
     def test_d435(self):
         info, i = self.check_device("D435", 87.0)

@@ -203,6 +203,17 @@ class UsbCamera(RsdTestCase):
         self.assertEqual(st["camera"]["state"], "attached")
         self.assertIsNone(st["recording"])
 
+        # controls go to the camera (XU emitter, laser power, exposure; PU gain) and are read back
+        res = c.call("device.set_controls", {"emitter_on": True, "laser_power_mw": 210, "exposure_us": 12000,
+                                             "gain": 32})
+        want = {"emitter_on": True, "laser_power_mw": 210, "exposure_us": 12000, "gain": 32}
+        self.assertEqual(res["controls"], want)
+        self.assertEqual(c.call("device.info")["controls"], want)
+        self.assertCallFails(c, "device.set_controls", {"laser_power_mw": 9999}, rsdtest.INVALID_PARAMS)
+        self.assertEqual(c.call("device.info")["controls"], want, "a refused value changed nothing")
+        sid3, _, _, _ = self.record(d, frames=5, label="controls", width=W, height=H, fps=FPS)
+        self.assertEqual(c.call("scene.get", {"id": sid3})["controls"], want)
+
     def test_faults_are_dropped(self):
         d = self.start_emu()
         c = self.client(d)

@@ -226,6 +226,55 @@ static void read_controls(ucam *c) {
                 c->controls.gain = b[0] | b[1] << 8;
 }
 
+static int unit_set(ucam *c, uint8_t unit, uint8_t iface, uint8_t sel, uint8_t *data, uint16_t len) {
+        int r = ctrl(c, REQ_SET_CLASS_IF, UVC_SET_CUR, (uint16_t) (sel << 8), (uint16_t) (unit << 8 | iface), data, len);
+        if (r == -EPIPE)
+                return -ERANGE;         /* the device stalls a value out of its range */
+        return r < 0 ? r : 0;
+}
+
+static int usb_set_controls(rsd_camera *cam, const rsd_camera_controls *w, unsigned mask) {
+        ucam *c = ucam_from(cam);
+        uint8_t b[4];
+        int r = 0;
+
+        if (!c->attached || !c->h)
+                return -ENODEV;
+        if (c->depth)
+                return -EBUSY;
+        if ((mask & (RSD_CAMERA_CTL_EMITTER | RSD_CAMERA_CTL_LASER_POWER | RSD_CAMERA_CTL_EXPOSURE)) && !c->have_xu)
+                return -EOPNOTSUPP;
+        if ((mask & RSD_CAMERA_CTL_GAIN) && !c->have_pu)
+                return -EOPNOTSUPP;
+        if (r == 0 && (mask & RSD_CAMERA_CTL_EMITTER)) {
+                b[0] = w->emitter_on ? 1 : 0;   /* 1: laser on (2 would be laser-auto) */
+                r = unit_set(c, c->xu_id, c->xu_iface, XU_EMITTER, b, 1);
+        }
+        if (r == 0 && (mask & RSD_CAMERA_CTL_LASER_POWER)) {
+                if (w->laser_power_mw < 0 || w->laser_power_mw > 0xffff)
+                        return -ERANGE;
+                b[0] = (uint8_t) w->laser_power_mw;
+                b[1] = (uint8_t) (w->laser_power_mw >> 8);
+                r = unit_set(c, c->xu_id, c->xu_iface, XU_LASER_POWER, b, 2);
+        }
+        if (r == 0 && (mask & RSD_CAMERA_CTL_EXPOSURE)) {
+                if (w->exposure_us < 1)
+                        return -ERANGE;
+                for (int i = 0; i < 4; i++)
+                        b[i] = (uint8_t) ((uint32_t) w->exposure_us >> (8 * i));
+                r = unit_set(c, c->xu_id, c->xu_iface, XU_EXPOSURE, b, 4);
+        }
+        if (r == 0 && (mask & RSD_CAMERA_CTL_GAIN)) {
+                if (w->gain < 0 || w->gain > 0xffff)
+                        return -ERANGE;
+                b[0] = (uint8_t) w->gain;
+                b[1] = (uint8_t) (w->gain >> 8);
+                r = unit_set(c, c->pu_id, c->pu_iface, PU_GAIN_CONTROL, b, 2);
+        }
+        read_controls(c);       /* what the device holds now, set or not */
+        return r;
+}
+
 /* ---- opening ------------------------------------------------------------------------- */
 
 static int read_descriptor(ucam *c, uint8_t type, uint8_t index, uint16_t lang, uint8_t *buf, uint16_t len) {
@@ -1162,6 +1211,7 @@ static const rsd_camera_ops usb_ops = {
         .get_default_mode = usb_get_default_mode,
         .get_intrinsics = usb_get_intrinsics,
         .get_controls = usb_get_controls,
+        .set_controls = usb_set_controls,
         .start = usb_start,
         .stop = usb_stop,
         .is_attached = usb_is_attached,
