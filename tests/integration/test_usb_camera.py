@@ -105,6 +105,24 @@ class UsbCamera(RsdTestCase):
         d.start()
         return d
 
+    def record_with_faults(self, d, frames, label, injected):
+        """A recording during which, once it has begun, the camera sends the faults
+        {kind: count}; it must complete. Returns the scene id."""
+        with d.client() as ev:
+            ev.call("events.subscribe", {"topics": ["scene"]})
+            sid = ev.call("scene.record", {"frames": frames, "label": label, "width": W, "height": H,
+                                           "fps": FPS})["scene_id"]
+            got = ev.collect_until(lambda m: m.get("method") == "scene.progress"
+                                   and m["params"].get("scene_id") == sid, rsdtest.T_RECORD)
+            for kind, n in injected.items():
+                d.emu("fault", kind, n)
+            got += ev.collect_until(lambda m: m.get("method") == "scene.state"
+                                    and m["params"].get("scene_id") == sid
+                                    and m["params"].get("state") != "recording", rsdtest.T_RECORD)
+        end = [m["params"] for m in got if m.get("method") == "scene.state"][-1]
+        self.assertEqual(end["state"], "complete", "%r\n%s" % (end, summarize(got)))
+        return sid
+
     def check_frames(self, d, sid, n, w=W, h=H, min_color=0.5):
         """The stored frames are whole frames of the emulated scene, none from a fault."""
         self.assertEqual(db_frame_count(d.db, sid), n)
@@ -219,19 +237,7 @@ class UsbCamera(RsdTestCase):
         c = self.client(d)
         before = d.emu_stats()
         injected = {"err": 2, "noeof": 1, "fid": 2, "short": 2, "stall": 1}
-        with d.client() as ev:
-            ev.call("events.subscribe", {"topics": ["scene"]})
-            sid = ev.call("scene.record", {"frames": 60, "label": "faults", "width": W, "height": H,
-                                           "fps": FPS})["scene_id"]
-            got = ev.collect_until(lambda m: m.get("method") == "scene.progress"
-                                   and m["params"].get("scene_id") == sid, rsdtest.T_RECORD)
-            for kind, n in injected.items():
-                d.emu("fault", kind, n)
-            got += ev.collect_until(lambda m: m.get("method") == "scene.state"
-                                    and m["params"].get("scene_id") == sid
-                                    and m["params"].get("state") != "recording", rsdtest.T_RECORD)
-        end = [m["params"] for m in got if m.get("method") == "scene.state"][-1]
-        self.assertEqual(end["state"], "complete", "%r\n%s" % (end, summarize(got)))
+        sid = self.record_with_faults(d, 60, "faults", injected)
         after = d.emu_stats()
         for kind, n in injected.items():
             self.assertEqual(after[kind] - before[kind], n,
@@ -330,19 +336,7 @@ class UsbCamera(RsdTestCase):
         before = d.emu_stats()
         self.assertGreaterEqual(before["payloads"], 13 * before["frames"] - 13, before)
         injected = {"err": 1, "noeof": 1, "fid": 1, "short": 1}
-        with d.client() as ev:
-            ev.call("events.subscribe", {"topics": ["scene"]})
-            sid = ev.call("scene.record", {"frames": 30, "label": "multi-faults", "width": W,
-                                           "height": H, "fps": FPS})["scene_id"]
-            got = ev.collect_until(lambda m: m.get("method") == "scene.progress"
-                                   and m["params"].get("scene_id") == sid, rsdtest.T_RECORD)
-            for kind, n in injected.items():
-                d.emu("fault", kind, n)
-            got += ev.collect_until(lambda m: m.get("method") == "scene.state"
-                                    and m["params"].get("scene_id") == sid
-                                    and m["params"].get("state") != "recording", rsdtest.T_RECORD)
-        end = [m["params"] for m in got if m.get("method") == "scene.state"][-1]
-        self.assertEqual(end["state"], "complete", "%r\n%s" % (end, summarize(got)))
+        sid = self.record_with_faults(d, 30, "multi-faults", injected)
         after = d.emu_stats()
         for kind, n in injected.items():
             self.assertEqual(after[kind] - before[kind], n, after)

@@ -656,10 +656,23 @@ static void *stream_buf(uint8_t **buf, size_t *cap, size_t need) {
         return *buf;
 }
 
+/* GET_LEN (the control's length) and GET_INFO (GET and SET supported); 0 when buf is too short. */
+static int len_info_answer(uint8_t req, uint16_t ctl_len, uint8_t *data, uint16_t len) {
+        if (req == GET_LEN && len >= 2) {
+                put16(data, ctl_len);
+                return 2;
+        }
+        if (req == GET_INFO && len >= 1) {
+                data[0] = 0x03;
+                return 1;
+        }
+        return 0;
+}
+
 static int vs_request(rsd_d435_model *m, rsd_d435_stream s, uint8_t req, uint8_t sel,
                       uint8_t *data, uint16_t len, uint8_t *err) {
         stream_state *st = &m->st[s];
-        int plen = rsd_d435_probe_length(&m->o);
+        int plen = rsd_d435_probe_length(&m->o), n;
 
         if (sel == 0x01 || sel == 0x02) {   /* VS_PROBE_CONTROL, VS_COMMIT_CONTROL */
                 probe *target = sel == 0x01 ? &st->probe : &st->commit;
@@ -698,20 +711,15 @@ static int vs_request(rsd_d435_model *m, rsd_d435_stream s, uint8_t req, uint8_t
                         if (req == GET_CUR && p.format == 0)
                                 p = default_probe(m, s, GET_DEF);
                         encode_probe(m, s, &p, b, plen);
-                        int n = len < plen ? len : plen;
+                        n = len < plen ? len : plen;
                         memcpy(data, b, (size_t) n);
                         return n;
                 }
                 case GET_LEN:
-                        if (len < 2)
-                                break;
-                        put16(data, (uint16_t) plen);
-                        return 2;
                 case GET_INFO:
-                        if (len < 1)
-                                break;
-                        data[0] = 0x03;
-                        return 1;
+                        if ((n = len_info_answer(req, (uint16_t) plen, data, len)) > 0)
+                                return n;
+                        break;
                 default:
                         break;
                 }
@@ -731,6 +739,7 @@ static int vs_request(rsd_d435_model *m, rsd_d435_stream s, uint8_t req, uint8_t
 static int scalar_request(uint8_t req, const struct ctl_range *r, uint32_t *cur, uint8_t *data,
                           uint16_t len, uint8_t *err) {
         uint32_t v;
+        int n;
         switch (req) {
         case SET_CUR:
                 if (len != r->len) {
@@ -750,15 +759,10 @@ static int scalar_request(uint8_t req, const struct ctl_range *r, uint32_t *cur,
         case GET_RES: v = r->res; break;
         case GET_DEF: v = r->def; break;
         case GET_LEN:
-                if (len < 2)
-                        goto bad;
-                put16(data, r->len);
-                return 2;
         case GET_INFO:
-                if (len < 1)
-                        goto bad;
-                data[0] = 0x03;
-                return 1;
+                if ((n = len_info_answer(req, r->len, data, len)) > 0)
+                        return n;
+                goto bad;
         default:
                 goto bad;
         }
@@ -902,7 +906,7 @@ static void hwm_command(rsd_d435_model *m, const uint8_t *cmd) {
 static int xu_request(rsd_d435_model *m, uint8_t req, uint8_t sel, uint8_t *data, uint16_t len,
                       uint8_t *err) {
         uint32_t v;
-        int r;
+        int r, n;
 
         switch (sel) {
         case RSD_D435_XU_HWMON:
@@ -918,15 +922,10 @@ static int xu_request(rsd_d435_model *m, uint8_t req, uint8_t sel, uint8_t *data
                         memcpy(data, m->hwm_reply, RSD_D435_HWMON_SIZE);
                         return len;
                 case GET_LEN:
-                        if (len < 2)
-                                break;
-                        put16(data, RSD_D435_HWMON_SIZE);
-                        return 2;
                 case GET_INFO:
-                        if (len < 1)
-                                break;
-                        data[0] = 0x03;
-                        return 1;
+                        if ((n = len_info_answer(req, RSD_D435_HWMON_SIZE, data, len)) > 0)
+                                return n;
+                        break;
                 default:
                         break;
                 }
