@@ -45,6 +45,15 @@ class Augment(rsdtest.RsdTestCase):
         self.ids = noiseloop.record_scenes(self, d, 2, FRAMES)
         return d
 
+    def fitted(self, d):
+        """A subscribed connection and the fit of physical model "m" on the two scenes."""
+        c = self.client(d)
+        c.call("events.subscribe", {"topics": ["job"]})
+        c.call("model.create", {"name": "m"})
+        fit = noiseloop.run_job(self, c, "model.fit", {"name": "m", "scenes": self.ids, "max_pixels": 4000,
+                                                       "samples": 4})
+        return c, fit
+
     def rsd_client(self, d):
         c = rsd.Client(d.sock, timeout=rsdtest.T_RPC)
         self.addCleanup(c.close)
@@ -104,11 +113,7 @@ class Augment(rsdtest.RsdTestCase):
     # -- (a) streams from the naive baselines and a fitted model; (d) ranks
     def test_streams(self):
         d = self.daemon()
-        c = self.client(d)
-        c.call("events.subscribe", {"topics": ["job"]})
-        c.call("model.create", {"name": "m"})
-        fit = noiseloop.run_job(self, c, "model.fit", {"name": "m", "scenes": self.ids, "max_pixels": 4000,
-                                                       "samples": 4})
+        c, fit = self.fitted(d)
         rc = self.rsd_client(d)
         gts = {}
         for sid in self.ids:
@@ -272,11 +277,7 @@ class Augment(rsdtest.RsdTestCase):
 
     def test_offline(self):
         d = self.daemon()
-        c = self.client(d)
-        c.call("events.subscribe", {"topics": ["job"]})
-        c.call("model.create", {"name": "m"})
-        fit = noiseloop.run_job(self, c, "model.fit", {"name": "m", "scenes": self.ids, "max_pixels": 4000,
-                                                       "samples": 4})
+        c, fit = self.fitted(d)
         rc = self.rsd_client(d)
         gts = {sid: rc.call_arrays("scene.gt", id=sid)[1] for sid in self.ids}
         out = os.path.join(d.dir, "aug")

@@ -13,37 +13,13 @@
 
 #include "check.h"
 #include "d435_model.h"
+#include "emu_control.h"
 #include "daemon/device/usb/usb_camera.h"
 #include "daemon/device/usb/usb_transport.h"
 
 /* One command to the harness, its one-line answer into reply. */
 static int emu(const char *cmd, char *reply, size_t n) {
-        const char *path = getenv("RSD_USBEMU_CONTROL");
-        struct sockaddr_un sa = { .sun_family = AF_UNIX };
-        int fd, k;
-        size_t got = 0;
-
-        if (!path || strlen(path) >= sizeof(sa.sun_path))
-                return -ENOENT;
-        strcpy(sa.sun_path, path);
-        fd = socket(AF_UNIX, SOCK_STREAM | SOCK_CLOEXEC, 0);
-        if (fd < 0 || connect(fd, (struct sockaddr *) &sa, sizeof(sa)) < 0) {
-                if (fd >= 0)
-                        close(fd);
-                return -errno;
-        }
-        if (write(fd, cmd, strlen(cmd)) < 0 || write(fd, "\n", 1) < 0) {
-                close(fd);
-                return -EIO;
-        }
-        while (got + 1 < n && (k = (int) read(fd, reply + got, n - got - 1)) > 0) {
-                got += (size_t) k;
-                if (memchr(reply, '\n', got))
-                        break;
-        }
-        reply[got] = 0;
-        close(fd);
-        return strstr(reply, "ok") ? 0 : -EIO;
+        return rsd_usbemu_command(cmd, reply, n);
 }
 
 static void test_transport(uv_loop_t *loop) {

@@ -1,6 +1,6 @@
 # The emulated D435 (tests/usbemu/README.md): a pure-C model of the camera's USB side, and
 # (with umockdev) rsd-usbemu, which serves it to real processes through umockdev's preload.
-usbemu_model_lib = static_library('rsd-usbemu-model', 'd435_model.c',
+usbemu_model_lib = static_library('rsd-usbemu-model', 'd435_model.c', 'emu_control.c',
   include_directories : inc,
   dependencies : [m_dep])
 usbemu_model_dep = declare_dependency(link_with : usbemu_model_lib,
@@ -26,7 +26,7 @@ if umockdev_dep.found() and usbemu_glib_dep.found() and usbemu_gio_dep.found()
                     umockdev_preload_dep])
   # Plain libusb in a preloaded child process of the harness.
   test_usbemu_libusb = executable('test_usbemu_libusb', 'test_usbemu_libusb.c',
-    dependencies : [usb_dep])
+    dependencies : [usb_dep, usbemu_model_dep])
   test('usbemu_libusb', rsd_usbemu,
     args : ['--control', meson.current_build_dir() / 'usbemu_libusb.sock', '--',
             test_usbemu_libusb.full_path()],

@@ -19,6 +19,8 @@
 #include <time.h>
 #include <unistd.h>
 
+#include "emu_control.h"
+
 static int failures;
 
 #define CHECK(c) do { \
@@ -52,35 +54,10 @@ static double now_ms(void) {
 
 /* One command to the harness; returns 0 when it answered "ok". */
 static int harness(const char *cmd) {
-        const char *path = getenv("RSD_USBEMU_CONTROL");
-        struct sockaddr_un a = { .sun_family = AF_UNIX };
         char reply[512];
-        int fd, n = 0;
-
-        if (!path)
-                return -ENOENT;
-        snprintf(a.sun_path, sizeof(a.sun_path), "%s", path);
-        fd = socket(AF_UNIX, SOCK_STREAM | SOCK_CLOEXEC, 0);
-        if (fd < 0 || connect(fd, (struct sockaddr *) &a, sizeof(a)) < 0) {
-                if (fd >= 0)
-                        close(fd);
-                return -errno;
-        }
-        if (write(fd, cmd, strlen(cmd)) < 0 || write(fd, "\n", 1) < 0) {
-                close(fd);
-                return -EIO;
-        }
-        shutdown(fd, SHUT_WR);
-        for (;;) {
-                ssize_t k = read(fd, reply + n, sizeof(reply) - 1 - (size_t) n);
-                if (k <= 0)
-                        break;
-                n += (int) k;
-        }
-        close(fd);
-        reply[n] = 0;
+        int r = rsd_usbemu_command(cmd, reply, sizeof(reply));
         fprintf(stderr, "harness %s: %s", cmd, reply);
-        return strncmp(reply, "usbemu: ok", 10) == 0 ? 0 : -EIO;
+        return r;
 }
 
 static int ctrl(libusb_device_handle *h, uint8_t type, uint8_t req, uint16_t val, uint16_t idx,
