@@ -320,6 +320,10 @@ static void camera_on_event(rsd_camera *cam, rsd_camera_event ev, int err, void 
                 log_notice("camera %s %s: %s", info.model, info.serial,
                            ev == RSD_CAMERA_ATTACHED ? "attached" : "detached");
         rsd_recorder_camera_event(d, ev, err);
+        /* what arrives may be another unit (a swapped camera): scenes from now on belong
+         * to its row, with its serial and calibration */
+        if (ev == RSD_CAMERA_ATTACHED && rsd_daemon_register_camera(d) < 0)
+                log_warning("camera %s %s: cannot record it in the database, ignoring", info.model, info.serial);
         if (ev != RSD_CAMERA_STREAM_ERROR) {
                 cJSON *p = cJSON_CreateObject();
                 cJSON_AddStringToObject(p, "state", ev == RSD_CAMERA_ATTACHED ? "attached" : "detached");
