@@ -65,12 +65,11 @@ typedef struct rsd_sim_camera {
         uint32_t rec_scene_index;   /* of the current / last recording */
         rsd_sim_render *render;     /* clean render of scene at render->view's size */
         rsd_sim_render *part;       /* scratch for motion frames, same view */
-        /* library truth (opt.noise_library): the model, and per render the clean depth and
-         * its features, built with the render on the threadpool */
+        /* library truth (opt.noise_library): the model, and per render its plan (the draw
+         * parameters on the clean render's depth and features), built with the render on the
+         * threadpool */
         rsd_noise_model *noise;
-        rsd_noise_camera noise_cam;
-        float *noise_clean;
-        rsd_pixel_features *noise_feat;
+        rsd_noise_plan *noise_plan; /* the model on the render: frames only draw from it */
         rsd_camera_controls controls;
         uint16_t *depth;            /* frame buffers, buf_n pixels */
         uint8_t *color;
@@ -419,12 +418,10 @@ struct sim_job {
         const rsd_sim_scene *scene;    /* reuse, or NULL: generate */
         rsd_sim_view view;
         rsd_sim_effects effects;
-        bool noise_library;
-        rsd_noise_camera_kind noise_kind;
+        const rsd_noise_model *noise;  /* with noise_library (the camera's, read-only) */
         rsd_sim_scene *new_scene;      /* outputs */
         rsd_sim_render *render;
-        float *noise_clean;            /* with noise_library */
-        rsd_pixel_features *noise_feat;
+        rsd_noise_plan *noise_plan;    /* with noise_library */
         int r;
 };
 
@@ -460,20 +457,29 @@ static int sim_noise_features(sim_job *j) {
         k = rsd_features_compute(&in, NULL, &feat);
         if (k < 0)
                 return k;
-        j->noise_clean = malloc(n * sizeof(float));
-        j->noise_feat = malloc(n * sizeof(rsd_pixel_features));
-        if (!j->noise_clean || !j->noise_feat) {
+        rsd_pixel_features *pf = malloc(n * sizeof(*pf));
+        if (!pf) {
                 rsd_features_free(&feat);
                 return -ENOMEM;
         }
-        memcpy(j->noise_clean, r->z, n * sizeof(float));
         for (size_t i = 0; i < n; i++) {
-                rsd_fit_features_from_planes(&feat, i, &j->noise_feat[i]);
+                rsd_fit_features_from_planes(&feat, i, &pf[i]);
                 if (!(r->z[i] > 0))
-                        j->noise_feat[i].z = 1;     /* never read: no ground truth gives 0 */
+                        pf[i].z = 1;     /* never read: no ground truth gives 0 */
         }
         rsd_features_free(&feat);
-        return 0;
+        /* the scene is static: the model's per-pixel draw parameters, once per render */
+        const rsd_sim_view *v = &r->view;
+        rsd_noise_camera cam = {
+                .kind = rsd_noise_model_camera(j->noise),
+                .fx = v->fx, .fy = v->fy, .cx = v->cx, .cy = v->cy,
+                .baseline_m = v->baseline_m,
+                .width = v->width, .height = v->height,
+                .depth_scale = v->depth_scale,
+        };
+        k = rsd_noise_plan_new(j->noise, &cam, r->z, pf, &j->noise_plan);
+        free(pf);
+        return k;
 }
 
 static void sim_job_work(uv_work_t *req) {
@@ -492,7 +498,7 @@ static void sim_job_work(uv_work_t *req) {
         /* the scene is static: ray cast it once, frames only add noise */
         rsd_sim_render_scene(j->render, scene, NULL);
         rsd_sim_render_effects(j->render, &j->effects);
-        if (j->noise_library)
+        if (j->noise)
                 j->r = sim_noise_features(j);
 }
 
@@ -538,22 +544,9 @@ static int sim_job_install(rsd_sim_camera *s, sim_job *j) {
         rsd_sim_render_free(s->render);
         s->render = j->render;
         j->render = NULL;
-        free(s->noise_clean);
-        free(s->noise_feat);
-        s->noise_clean = j->noise_clean;
-        s->noise_feat = j->noise_feat;
-        j->noise_clean = NULL;
-        j->noise_feat = NULL;
-        if (s->noise) {
-                rsd_sim_view *v = &s->render->view;
-                s->noise_cam = (rsd_noise_camera) {
-                        .kind = j->noise_kind,
-                        .fx = v->fx, .fy = v->fy, .cx = v->cx, .cy = v->cy,
-                        .baseline_m = v->baseline_m,
-                        .width = v->width, .height = v->height,
-                        .depth_scale = v->depth_scale,
-                };
-        }
+        rsd_noise_plan_free(s->noise_plan);
+        s->noise_plan = j->noise_plan;
+        j->noise_plan = NULL;
         if (j->new_scene) {
                 rsd_sim_scene_free(s->scene);
                 s->scene = j->new_scene;
@@ -574,8 +567,7 @@ static void sim_job_done(uv_work_t *req, int status) {
         r = sim_job_install(s, j);
         rsd_sim_render_free(j->render);
         rsd_sim_scene_free(j->new_scene);
-        free(j->noise_clean);
-        free(j->noise_feat);
+        rsd_noise_plan_free(j->noise_plan);
         free(j);
 
         if (s->closing) {
@@ -606,8 +598,7 @@ static int sim_queue_job(rsd_sim_camera *s) {
         j->index = s->want_index;
         j->scene = s->scene && s->scene_index == s->want_index ? s->scene : NULL;
         j->effects = s->opt.effects;
-        j->noise_library = s->noise != NULL;
-        j->noise_kind = s->noise ? rsd_noise_model_camera(s->noise) : RSD_NOISE_D435;
+        j->noise = s->noise;
         sim_view(s, s->want_mode.width, s->want_mode.height, &j->view);
         j->req.data = j;
         r = uv_queue_work(s->cam.loop, &j->req, sim_job_work, sim_job_done);
@@ -730,8 +721,8 @@ static int sim_produce(rsd_sim_camera *s, uint64_t k, uint32_t *ret_flags) {
         }
         rsd_sim_synthesize(s->render, &s->opt.effects, seed, gain, s->depth, s->color);
         if (s->noise) {
-                int r = rsd_noise_model_sample(s->noise, &s->noise_cam, s->noise_clean, s->noise_feat,
-                                               rsd_hash64(seed ^ 0x70a5eull), s->depth);
+                int r = rsd_noise_plan_sample(s->noise_plan, rsd_hash64(seed ^ 0x70a5eull), 0,
+                                              s->render->view.height, s->depth);
                 if (r < 0)
                         return r;
         }
@@ -896,8 +887,7 @@ static void on_frame_timer(uv_timer_t *t) {
 
 static void sim_free(rsd_sim_camera *s) {
         rsd_noise_model_free(s->noise);
-        free(s->noise_clean);
-        free(s->noise_feat);
+        rsd_noise_plan_free(s->noise_plan);
         rsd_sim_render_free(s->render);
         rsd_sim_render_free(s->part);
         rsd_sim_scene_free(s->scene);
