@@ -7,14 +7,7 @@
 #include <stdlib.h>
 #include <string.h>
 
-static int failures;
-
-#define CHECK(c) do { \
-        if (!(c)) { \
-                fprintf(stderr, "%s:%d: CHECK failed: %s\n", __FILE__, __LINE__, #c); \
-                failures++; \
-        } \
-} while (0)
+#include "tests/unit/check.h"
 
 static uint16_t g16(const uint8_t *p) {
         return (uint16_t) (p[0] | p[1] << 8);
@@ -234,10 +227,5 @@ int main(void) {
                         check_config(&o);
                 }
         check_live();
-        if (failures) {
-                fprintf(stderr, "%d checks failed\n", failures);
-                return 1;
-        }
-        printf("ok\n");
-        return 0;
+        return check_report("test_d435_model");
 }

@@ -21,20 +21,15 @@
 
 #include "emu_control.h"
 
-static int failures;
+#include "tests/unit/check.h"
 
-#define CHECK(c) do { \
-        if (!(c)) { \
-                fprintf(stderr, "%s:%d: CHECK failed: %s\n", __FILE__, __LINE__, #c); \
-                failures++; \
-        } \
-} while (0)
+/* CHECK_INT that names the libusb error */
 #define CHECK_RC(expr, want) do { \
         int rc_ = (expr); \
         if (rc_ != (want)) { \
                 fprintf(stderr, "%s:%d: %s = %d (%s), want %d\n", __FILE__, __LINE__, #expr, rc_, \
                         rc_ < 0 ? libusb_error_name(rc_) : "", (want)); \
-                failures++; \
+                check_failed_count++; \
         } \
 } while (0)
 
@@ -319,8 +314,8 @@ int main(void) {
         if (dev)
                 libusb_unref_device(dev);
         libusb_exit(ctx);
-        if (failures) {
-                fprintf(stderr, "FAIL: %d checks failed\n", failures);
+        if (check_failed_count) {
+                fprintf(stderr, "FAIL: %d checks failed\n", check_failed_count);
                 return 1;
         }
         fprintf(stderr, "PASS\n");
