@@ -88,6 +88,20 @@ static void help(void) {
                "                           e.g. default,low_albedo_dropout (--list-effects shows them)\n"
                "  --sim-effect-params LIST parameter overrides for --sim-effects, e.g.\n"
                "                           low_albedo_dropout.i50=0.1,axial_noise.s=0.12\n"
+               "  --sim-truth library|alt  where the depth noise of --sim-effects comes from. library\n"
+               "                           (default): the effect library itself. alt: a second,\n"
+               "                           independent truth whose functional forms were designed apart\n"
+               "                           from the library and deliberately differ from it (noise\n"
+               "                           growing with range, a soft band edge, shadows that spread,\n"
+               "                           flying pixels at depth edges, block-wise textureless loss;\n"
+               "                           see daemon/device/sim_truth_alt.h), so that diagnosing a\n"
+               "                           missing effect can be tested on data the fitted model did\n"
+               "                           not make. With alt, --sim-effects only names what is hidden:\n"
+               "                           default (the alt base, always on) plus any of\n"
+               "                           low_albedo_dropout, grazing_dropout, edge_flying_pixels,\n"
+               "                           range_limit, specular_dropout, textureless_dropout; without\n"
+               "                           --sim-effects, the alt base only. Its strengths are fixed\n"
+               "                           (no --sim-effect-params)\n"
                "  --list-effects           print the effect library (id, parameters, cause) and exit\n"
                "\n"
                "Signals: SIGTERM and SIGINT stop the daemon cleanly (a recording in progress is marked\n"
@@ -115,6 +129,7 @@ enum {
         ARG_LIST_METHODS, ARG_VERSION, ARG_SIM_MODEL, ARG_SIM_SEED, ARG_SIM_WIDTH, ARG_SIM_HEIGHT,
         ARG_SIM_FPS, ARG_SIM_SCENE_PER_REC, ARG_SIM_DISTURB, ARG_SIM_REPLUG,
         ARG_SIM_EFFECTS, ARG_SIM_EFFECT_PARAMS, ARG_LIST_EFFECTS, ARG_JOB_WORKERS, ARG_MAX_TRAINING,
+        ARG_SIM_TRUTH,
 };
 
 static int parse_size(const char *s, const char *opt, unsigned long long min, unsigned long long max,
@@ -157,10 +172,12 @@ static int parse_args(int argc, char **argv, rsd_options *o) {
                 {"sim-effects", required_argument, NULL, ARG_SIM_EFFECTS},
                 {"sim-effect-params", required_argument, NULL, ARG_SIM_EFFECT_PARAMS},
                 {"list-effects", no_argument, NULL, ARG_LIST_EFFECTS},
+                {"sim-truth", required_argument, NULL, ARG_SIM_TRUTH},
                 {0},
         };
         unsigned long long v;
         const char *sim_effects = NULL, *sim_effect_params = NULL;
+        bool sim_truth_alt = false;
         int c, k;
         while ((c = getopt_long(argc, argv, "vh", opts, NULL)) >= 0) {
                 switch (c) {
@@ -251,6 +268,14 @@ static int parse_args(int argc, char **argv, rsd_options *o) {
                 case ARG_SIM_EFFECTS: sim_effects = optarg; break;
                 case ARG_SIM_EFFECT_PARAMS: sim_effect_params = optarg; break;
                 case ARG_LIST_EFFECTS: list_effects(); return 0;
+                case ARG_SIM_TRUTH:
+                        if (strcmp(optarg, "alt") == 0) sim_truth_alt = true;
+                        else if (strcmp(optarg, "library") == 0) sim_truth_alt = false;
+                        else {
+                                fprintf(stderr, "rsdd: --sim-truth must be library or alt, not \"%s\"\n", optarg);
+                                return -EINVAL;
+                        }
+                        break;
                 default:
                         fprintf(stderr, "Try 'rsdd --help'.\n");
                         return -EINVAL;
@@ -260,11 +285,24 @@ static int parse_args(int argc, char **argv, rsd_options *o) {
                 fprintf(stderr, "rsdd: unexpected argument \"%s\"; try 'rsdd --help'\n", argv[optind]);
                 return -EINVAL;
         }
+        if (sim_truth_alt && sim_effect_params) {
+                fprintf(stderr, "rsdd: --sim-effect-params applies to the library truth only; --sim-truth alt "
+                        "has fixed built-in strengths\n");
+                return -EINVAL;
+        }
         if (sim_effect_params && !sim_effects) {
                 fprintf(stderr, "rsdd: --sim-effect-params needs --sim-effects\n");
                 return -EINVAL;
         }
-        if (sim_effects) {
+        if (sim_truth_alt) {
+                char err[320];
+                k = rsd_sim_options_set_truth_alt(&o->sim, sim_effects ? sim_effects : "default", err, sizeof(err));
+                if (k < 0) {
+                        fprintf(stderr, "rsdd: --sim-truth alt --sim-effects \"%s\": %s\n",
+                                sim_effects ? sim_effects : "default", err);
+                        return -EINVAL;
+                }
+        } else if (sim_effects) {
                 char err[160];
                 /* after the loop: the defaults and bounds depend on --sim-model */
                 k = rsd_sim_options_set_noise(&o->sim, sim_effects, sim_effect_params, err, sizeof(err));

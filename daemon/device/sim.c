@@ -70,6 +70,9 @@ typedef struct rsd_sim_camera {
          * threadpool */
         rsd_noise_model *noise;
         rsd_noise_plan *noise_plan; /* the model on the render: frames only draw from it */
+        /* alternative truth (opt.truth_alt): its static per-pixel plan of the render, built
+         * with the render on the threadpool */
+        rsd_sim_alt_plan *alt_plan;
         rsd_camera_controls controls;
         uint16_t *depth;            /* frame buffers, buf_n pixels */
         uint8_t *color;
@@ -116,6 +119,19 @@ void rsd_sim_options_init(rsd_sim_options *o) {
                 .lighting_gain = 0.3,   /* lights dimmed: strong enough for the motion rule */
         };
         rsd_sim_effects_init(&o->effects);
+        rsd_sim_alt_params_init(&o->alt);
+}
+
+int rsd_sim_options_set_truth_alt(rsd_sim_options *o, const char *effects, char *errbuf, size_t errlen) {
+        unsigned mask;
+        int r = rsd_sim_alt_parse_effects(effects, &mask, errbuf, errlen);
+
+        if (r < 0)
+                return r;
+        o->truth_alt = true;
+        o->alt_effects = mask;
+        o->noise_library = false;
+        return 0;
 }
 
 static int sim_noise_model(const rsd_sim_options *o, rsd_sim_model model, rsd_noise_model **ret) {
@@ -153,6 +169,7 @@ int rsd_sim_options_set_noise(rsd_sim_options *o, const char *effects, const cha
         snprintf(t.noise_effects, sizeof(t.noise_effects), "%s", effects);
         snprintf(t.noise_overrides, sizeof(t.noise_overrides), "%s", overrides);
         t.noise_library = true;
+        t.truth_alt = false;
         /* validate now, so a typo is a start-up error and not a failed recording */
         r = rsd_noise_model_new_from_list(RSD_NOISE_D435, effects, &m);
         if (r < 0) {
@@ -422,6 +439,10 @@ struct sim_job {
         rsd_sim_scene *new_scene;      /* outputs */
         rsd_sim_render *render;
         rsd_noise_plan *noise_plan;    /* with noise_library */
+        bool alt;                      /* truth_alt: its effects and strengths */
+        unsigned alt_effects;
+        rsd_sim_alt_params alt_params;
+        rsd_sim_alt_plan *alt_plan;    /* output, with truth_alt */
         int r;
 };
 
@@ -500,6 +521,9 @@ static void sim_job_work(uv_work_t *req) {
         rsd_sim_render_effects(j->render, &j->effects);
         if (j->noise)
                 j->r = sim_noise_features(j);
+        else if (j->alt)
+                /* from the render's own physical quantities, not from the library's features */
+                j->r = rsd_sim_alt_plan_new(j->render, j->alt_effects, &j->alt_params, &j->alt_plan);
 }
 
 static int sim_queue_job(rsd_sim_camera *s);
@@ -547,6 +571,9 @@ static int sim_job_install(rsd_sim_camera *s, sim_job *j) {
         rsd_noise_plan_free(s->noise_plan);
         s->noise_plan = j->noise_plan;
         j->noise_plan = NULL;
+        rsd_sim_alt_plan_free(s->alt_plan);
+        s->alt_plan = j->alt_plan;
+        j->alt_plan = NULL;
         if (j->new_scene) {
                 rsd_sim_scene_free(s->scene);
                 s->scene = j->new_scene;
@@ -568,6 +595,7 @@ static void sim_job_done(uv_work_t *req, int status) {
         rsd_sim_render_free(j->render);
         rsd_sim_scene_free(j->new_scene);
         rsd_noise_plan_free(j->noise_plan);
+        rsd_sim_alt_plan_free(j->alt_plan);
         free(j);
 
         if (s->closing) {
@@ -599,6 +627,9 @@ static int sim_queue_job(rsd_sim_camera *s) {
         j->scene = s->scene && s->scene_index == s->want_index ? s->scene : NULL;
         j->effects = s->opt.effects;
         j->noise = s->noise;
+        j->alt = s->opt.truth_alt;
+        j->alt_effects = s->opt.alt_effects;
+        j->alt_params = s->opt.alt;
         sim_view(s, s->want_mode.width, s->want_mode.height, &j->view);
         j->req.data = j;
         r = uv_queue_work(s->cam.loop, &j->req, sim_job_work, sim_job_done);
@@ -719,8 +750,13 @@ static int sim_produce(rsd_sim_camera *s, uint64_t k, uint32_t *ret_flags) {
                 gain = light->has_arg ? light->arg : s->opt.lighting_gain;
                 flags |= RSD_FRAME_FLAG_DISTURBED;
         }
-        rsd_sim_synthesize(s->render, &s->opt.effects, seed, gain, s->depth, s->color);
-        if (s->noise) {
+        /* with the alt truth the built-in pass makes only the colour */
+        rsd_sim_synthesize(s->render, &s->opt.effects, seed, gain, s->alt_plan ? NULL : s->depth, s->color);
+        if (s->alt_plan) {
+                int r = rsd_sim_alt_plan_draw(s->alt_plan, seed, 0, s->render->view.height, s->depth);
+                if (r < 0)
+                        return r;
+        } else if (s->noise) {
                 int r = rsd_noise_plan_sample(s->noise_plan, rsd_hash64(seed ^ 0x70a5eull), 0,
                                               s->render->view.height, s->depth);
                 if (r < 0)
@@ -888,6 +924,7 @@ static void on_frame_timer(uv_timer_t *t) {
 static void sim_free(rsd_sim_camera *s) {
         rsd_noise_model_free(s->noise);
         rsd_noise_plan_free(s->noise_plan);
+        rsd_sim_alt_plan_free(s->alt_plan);
         rsd_sim_render_free(s->render);
         rsd_sim_render_free(s->part);
         rsd_sim_scene_free(s->scene);
@@ -945,6 +982,9 @@ int rsd_sim_camera_new(uv_loop_t *loop, const rsd_sim_options *o, rsd_camera **r
         model = rsd_sim_model_from_string(o->model);
         if (model < 0 || o->n_disturb > RSD_SIM_MAX_DISTURBANCES || o->mode.width < 0 || o->mode.height < 0 ||
             o->mode.fps < 0)
+                return -EINVAL;
+        if (o->truth_alt && (o->noise_library || (o->alt_effects & ~(unsigned) RSD_SIM_ALT_ALL) ||
+                             rsd_sim_alt_params_check(&o->alt) < 0))
                 return -EINVAL;
 
         s = calloc(1, sizeof(*s));

@@ -12,6 +12,7 @@
 
 #include "daemon/device/camera.h"
 #include "daemon/device/sim_scene.h"
+#include "daemon/device/sim_truth_alt.h"
 
 #define RSD_SIM_MAX_DISTURBANCES 32
 
@@ -60,6 +61,14 @@ typedef struct rsd_sim_options {
         bool noise_library;
         char noise_effects[512];   /* "id,id,..." */
         char noise_overrides[1024];/* "effect.param=value,..." */
+        /* The alternative truth (sim_truth_alt.h) instead: depth frames from forms designed
+         * independently of the library and deliberately unlike it, so a diagnosis can be
+         * tested on data its own model did not make. alt_effects names the hidden effects by
+         * the library's ids (RSD_SIM_ALT_* bits; 0 = the alt base only), alt their strengths.
+         * Excludes noise_library. Colour and motion frames still come from the built-in pass. */
+        bool truth_alt;
+        unsigned alt_effects;
+        rsd_sim_alt_params alt;    /* rsd_sim_alt_params_init defaults */
         size_t n_disturb;
         rsd_sim_disturbance disturb[RSD_SIM_MAX_DISTURBANCES];
 } rsd_sim_options;
@@ -73,14 +82,21 @@ void rsd_sim_options_init(rsd_sim_options *o);
 int rsd_sim_options_parse_disturb(rsd_sim_options *o, const char *spec);
 /* Switches o to library truth with these effects and overrides. -ENOENT (unknown effect),
  * -EEXIST (duplicate), -EINVAL (syntax, unknown parameter), -ERANGE (outside bounds),
- * -ENAMETOOLONG; errbuf (may be NULL) gets a sentence. o is unchanged on failure. */
+ * -ENAMETOOLONG; errbuf (may be NULL) gets a sentence. o is unchanged on failure. Clears
+ * truth_alt. */
 int rsd_sim_options_set_noise(rsd_sim_options *o, const char *effects, const char *overrides,
                               char *errbuf, size_t errlen);
+/* Switches o to the alternative truth with these hidden effects: "default" (the alt base,
+ * always included), plus any of low_albedo_dropout, grazing_dropout, edge_flying_pixels,
+ * range_limit, specular_dropout, textureless_dropout; NULL or "" = the base only. Clears
+ * noise_library; o->alt keeps its strengths. -ENOENT (unknown id), -EEXIST (duplicate),
+ * -EINVAL (empty item); errbuf (may be NULL) gets a sentence. o is unchanged on failure. */
+int rsd_sim_options_set_truth_alt(rsd_sim_options *o, const char *effects, char *errbuf, size_t errlen);
 const char *rsd_sim_disturbance_type_to_string(rsd_sim_disturbance_type t);
 rsd_sim_disturbance_type rsd_sim_disturbance_type_from_string(const char *s);
 
 /* The camera starts attached (no ATTACHED event at creation). -EINVAL for a bad model or
- * mode, -ENOMEM. The caller sets callbacks with rsd_camera_set_callbacks() before start().
+ * mode, both truths at once or out-of-range alt strengths, -ENOMEM. The caller sets callbacks with rsd_camera_set_callbacks() before start().
  *
  * start(cam, NULL) starts the default mode. When the scene or mode differs from the last
  * recording, start() returns at once and the clean render runs on the libuv threadpool

@@ -4,6 +4,7 @@ unit_tests = {
   'rpc' : ['test_rpc.c'],
   'store' : ['test_store.c'],
   'sim' : ['test_sim.c'],
+  'sim_alt' : ['test_sim_alt.c'],
   'consolidate' : ['test_consolidate.c'],
   'noise_effects' : ['test_noise_effects.c'],
   'noise_features' : ['test_noise_features.c'],
