@@ -3,6 +3,7 @@
  * waits for them with a progress bar (Ctrl-C cancels), as for scene process. */
 #include <inttypes.h>
 #include <math.h>
+#include <stdarg.h>
 #include <stdio.h>
 #include <stdlib.h>
 #include <string.h>
@@ -140,12 +141,23 @@ static void print_params(const cJSON *params) {
         table_free(t);
 }
 
+/* The held-out score: the model's excess negative log-likelihood over what the measurements
+ * allow, nats per pixel-frame (PROTOCOL.md, model.compare), printed with 4 significant digits. */
+#define SCORE_UNIT "nats per pixel-frame"
+
+static const char *fmt_score(const cJSON *s, const char *key, char *buf, size_t n) {
+        double v;
+        return fmt_sig(json_num(s, key, &v) ? v : NAN, 4, buf, n);
+}
+
 static void print_scores(const cJSON *s) {
         static const struct {
                 const char *key, *label, *unit;
                 double scale;
         } rows[] = {
-                {"score", "score (CRPS, lower is better)", "mm", 1000},
+                {"crps_m", "CRPS (sampled frames)", "mm", 1000},
+                {"crps_dropout_frames_m", "  over dropout frames", "mm", 1000},
+                {"crps_valid_frames_m", "  over valid frames", "mm", 1000},
                 {"logloss", "dropout log-loss", "nats/frame", 1},
                 {"brier", "dropout Brier", "", 1},
                 {"ece", "calibration error (ECE)", "", 1},
@@ -156,12 +168,26 @@ static void print_scores(const cJSON *s) {
                 {"z_std", "z-score std (target 1)", "", 1},
                 {"median_abs_log_sigma_ratio", "median |ln(sigma_model/sigma_measured)|", "", 1},
         };
+        static const struct {
+                const char *key, *label;
+        } parts[] = {
+                {"score_dropout", "  dropout part"},
+                {"score_noise", "  depth-noise part"},
+                {"score_static", "static offset (not in the score)"},
+        };
         if (!cJSON_IsObject(s)) {
                 printf("  (no held-out scores: the fit had no validation scene)\n");
                 return;
         }
+        char b[64];
+        double v;
+        if (json_num(s, "score", &v))
+                kv_print(stdout, 42, "score (excess NLL, lower is better)", "%s " SCORE_UNIT,
+                         fmt_sig(v, 4, b, sizeof(b)));
+        for (size_t i = 0; i < RSD_ARRAY_SIZE(parts); i++)
+                if (json_num(s, parts[i].key, &v))
+                        kv_print(stdout, 42, parts[i].label, "%s " SCORE_UNIT, fmt_sig(v, 4, b, sizeof(b)));
         for (size_t i = 0; i < RSD_ARRAY_SIZE(rows); i++) {
-                double v;
                 if (json_num(s, rows[i].key, &v))
                         kv_print(stdout, 42, rows[i].label, "%.5g%s%s", v * rows[i].scale, *rows[i].unit ? " " : "",
                                  rows[i].unit);
@@ -283,27 +309,23 @@ int verb_model_create(_unused_ int argc, char **argv) {
 }
 
 static void show_list(const cJSON *res) {
-        table *t = table_new("NAME", "KIND", "CAMERA", "VERSION", "FITTED", "SCORE_MM", "EFFECTS", NULL);
+        table *t = table_new("NAME", "KIND", "CAMERA", "VERSION", "FITTED", "SCORE", "EFFECTS", NULL);
         const cJSON *e;
         cJSON_ArrayForEach(e, cJSON_GetObjectItemCaseSensitive(res, "models")) {
                 char eff[512];
-                double s;
                 table_add_string(t, json_str(e, "name"));
                 table_add_string(t, json_str(e, "kind"));
                 table_add_string(t, json_str(e, "camera"));
                 table_add_int(t, json_int(e, "version", 0));
                 table_add_json(t, TABLE_INT, cJSON_GetObjectItemCaseSensitive(e, "fitted_version"));
-                if (json_num(e, "score", &s))
-                        table_add_double(t, s * 1000);
-                else
-                        table_add_empty(t);
+                table_add_json(t, TABLE_DOUBLE, cJSON_GetObjectItemCaseSensitive(e, "score"));
                 table_add_string(t, effects_line(cJSON_GetObjectItemCaseSensitive(e, "effects"), eff, sizeof(eff)));
         }
-        table_set_precision(t, 5, 3);
+        table_set_significant(t, 5, 4);
         table_print(t, stdout, arg_legend);
         if (arg_legend)
-                printf("\n%zu model%s. FITTED: the newest fitted version; SCORE_MM: its held-out CRPS.\n",
-                       table_rows(t), table_rows(t) == 1 ? "" : "s");
+                printf("\n%zu model%s. FITTED: the newest fitted version; SCORE: its held-out score (excess NLL, "
+                       SCORE_UNIT ", lower is better).\n", table_rows(t), table_rows(t) == 1 ? "" : "s");
         table_free(t);
 }
 
@@ -353,19 +375,21 @@ int verb_model_remove_effect(_unused_ int argc, char **argv) {
 /* ---- history ---- */
 
 static void show_history(const cJSON *res) {
-        table *t = table_new("VERSION", "CHANGE", "SCORE_MM", "LOGLOSS", "NLL", "ECE", "Z_STD", "EFFECTS", NULL);
+        table *t = table_new("VERSION", "CHANGE", "SCORE", "DROPOUT", "NOISE", "STATIC", "CRPS_MM", "ECE", "Z_STD",
+                             "EFFECTS", NULL);
         const cJSON *e;
-        double best = INFINITY, worst = 0;
+        double best = INFINITY, worst = -INFINITY;
         cJSON_ArrayForEach(e, cJSON_GetObjectItemCaseSensitive(res, "versions")) {
                 const cJSON *s = cJSON_GetObjectItemCaseSensitive(e, "scores");
                 char eff[512];
                 double x;
                 table_add_int(t, json_int(e, "version", 0));
                 table_add_string(t, json_str(e, "change"));
-                static const char *const keys[] = {"score", "logloss", "nll", "ece", "z_std"};
+                static const char *const keys[] = {"score", "score_dropout", "score_noise", "score_static", "crps_m",
+                                                   "ece", "z_std"};
                 for (size_t i = 0; i < RSD_ARRAY_SIZE(keys); i++)
                         if (json_num(s, keys[i], &x))
-                                table_add_double(t, i == 0 ? x * 1000 : x);
+                                table_add_double(t, i == 4 ? x * 1000 : x);
                         else
                                 table_add_empty(t);
                 if (json_num(s, "score", &x)) {
@@ -374,24 +398,36 @@ static void show_history(const cJSON *res) {
                 }
                 table_add_string(t, effects_line(cJSON_GetObjectItemCaseSensitive(e, "effects"), eff, sizeof(eff)));
         }
-        for (int i = 2; i <= 6; i++)
-                table_set_precision(t, (size_t)i, 4);
+        for (int i = 2; i <= 5; i++)
+                table_set_significant(t, (size_t)i, 4);
+        table_set_precision(t, 6, 2);
+        table_set_precision(t, 7, 4);
+        table_set_precision(t, 8, 3);
         table_print(t, stdout, arg_legend);
         table_free(t);
-        if (!(worst > 0))
+        if (!isfinite(best))
                 return;
-        /* the chart: one bar per fitted version, the error falling */
-        printf("\nHeld-out score (CRPS, mm; shorter is better):\n");
+        if (arg_legend)
+                printf("\nSCORE: the held-out excess NLL in " SCORE_UNIT " (lower is better; about 0 when\n"
+                       "the model describes the held-out frames as well as they can be described) = DROPOUT + NOISE.\n"
+                       "STATIC, the offset of a pixel's mean from the ground truth, is not part of it. CRPS_MM: the\n"
+                       "CRPS of sampled frames.\n");
+        /* the chart: one bar per fitted version, the score falling */
+        printf("\nHeld-out score (" SCORE_UNIT "; shorter is better):\n");
+        double base = fmin(0, best), span = worst - base;
         cJSON_ArrayForEach(e, cJSON_GetObjectItemCaseSensitive(res, "versions")) {
+                const cJSON *s = cJSON_GetObjectItemCaseSensitive(e, "scores");
                 double x;
-                if (!json_num(cJSON_GetObjectItemCaseSensitive(e, "scores"), "score", &x))
+                if (!json_num(s, "score", &x))
                         continue;
-                int w = (int)lround(50.0 * x / worst);
-                char bar[64];
+                int w = span > 0 ? (int)lround(50.0 * (x - base) / span) : 0;
+                char bar[64], b[3][32];
+                w = w < 0 ? 0 : w > 50 ? 50 : w;
                 memset(bar, '#', (size_t)w);
                 bar[w] = 0;
-                printf("  v%-3" PRId64 " %-50s %8.3f%s\n", json_int(e, "version", 0), bar, x * 1000,
-                       x == best ? "  <- best" : "");
+                printf("  v%-3" PRId64 " %-50s %10s  (dropout %s, noise %s)%s\n", json_int(e, "version", 0), bar,
+                       fmt_sig(x, 4, b[0], sizeof(b[0])), fmt_score(s, "score_dropout", b[1], sizeof(b[1])),
+                       fmt_score(s, "score_noise", b[2], sizeof(b[2])), x == best ? "  <- best" : "");
         }
 }
 
@@ -766,6 +802,29 @@ static void show_compare(const cJSON *res) {
         printf("Model %s version %" PRId64 " on scenes %s:\n", json_str(res, "model"), json_int(res, "version", 0),
                ids_line(cJSON_GetObjectItemCaseSensitive(res, "scenes"), sc, sizeof(sc)));
         print_scores(cJSON_GetObjectItemCaseSensitive(res, "scores"));
+        const cJSON *per_scene = cJSON_GetObjectItemCaseSensitive(res, "per_scene"), *e;
+        if (cJSON_GetArraySize(per_scene) > 1) {
+                printf("\nPer scene (scores in " SCORE_UNIT "):\n");
+                table *t = table_new("SCENE", "SCORE", "DROPOUT", "NOISE", "STATIC", "CRPS_MM", "PIXEL_FRAMES", NULL);
+                cJSON_ArrayForEach(e, per_scene) {
+                        const cJSON *s = cJSON_GetObjectItemCaseSensitive(e, "scores");
+                        double x;
+                        table_add_json(t, TABLE_INT, cJSON_GetObjectItemCaseSensitive(e, "scene"));
+                        static const char *const keys[] = {"score", "score_dropout", "score_noise", "score_static"};
+                        for (size_t i = 0; i < RSD_ARRAY_SIZE(keys); i++)
+                                table_add_json(t, TABLE_DOUBLE, cJSON_GetObjectItemCaseSensitive(s, keys[i]));
+                        if (json_num(s, "crps_m", &x))
+                                table_add_double(t, x * 1000);
+                        else
+                                table_add_empty(t);
+                        table_add_json(t, TABLE_INT, cJSON_GetObjectItemCaseSensitive(s, "frames"));
+                }
+                for (int i = 1; i <= 4; i++)
+                        table_set_significant(t, (size_t)i, 4);
+                table_set_precision(t, 5, 2);
+                table_print(t, stdout, arg_legend);
+                table_free(t);
+        }
         const cJSON *tables = cJSON_GetObjectItemCaseSensitive(res, "tables");
         if (cJSON_GetArraySize(tables) > 0) {
                 printf("\nWhere the loss concentrates (bins whose share of the loss most exceeds their share of "
@@ -811,10 +870,14 @@ int verb_model_compare(_unused_ int argc, char **argv) {
 static void show_diagnose(const cJSON *res) {
         const char *verdict = json_str(res, "verdict");
         double base;
+        char bs[32];
         printf("Diagnosis of model %s version %" PRId64, json_str(res, "model"), json_int(res, "version", 0));
-        if (json_num(res, "base_nll", &base))
+        if (json_num(res, "base_excess", &base))
+                printf(" (held-out score: %s " SCORE_UNIT ")", fmt_sig(base, 4, bs, sizeof(bs)));
+        else if (json_num(res, "base_nll", &base))
                 printf(" (%s: %.5g)", json_str(res, "metric") ? json_str(res, "metric") : "held-out NLL", base);
-        printf("\nGAIN: how much lower the held-out NLL is with the effect added and fitted.\n\n");
+        printf("\nGAIN: how much lower the held-out score is with the effect added and fitted (" SCORE_UNIT
+               ");\nLOWER_95: the lower end of its 95%% bootstrap interval.\n\n");
         table *t = table_new("RANK", "EFFECT", "GAIN", "+-SE", "LOWER_95", "SIGNIFICANT", "EVIDENCE", NULL);
         const cJSON *e;
         cJSON_ArrayForEach(e, cJSON_GetObjectItemCaseSensitive(res, "candidates")) {
@@ -828,17 +891,24 @@ static void show_diagnose(const cJSON *res) {
                 table_add_string(t, json_str(ev, "feature"));
         }
         for (int i = 2; i <= 4; i++)
-                table_set_precision(t, (size_t)i, 5);
+                table_set_significant(t, (size_t)i, 4);
         table_print(t, stdout, arg_legend);
         table_free(t);
         printf("\n");
         if (verdict) {
                 const cJSON *first = cJSON_GetArrayItem(cJSON_GetObjectItemCaseSensitive(res, "candidates"), 0);
                 printf("Verdict: %s is missing. %s\n", verdict, json_str(first, "cause") ? json_str(first, "cause") : "");
-                printf("Add it and refit: rsdctl model add-effect %s %s && rsdctl model fit %s\n",
-                       json_str(res, "model"), verdict, json_str(res, "model"));
-        } else
-                printf("Verdict: none. No candidate effect improves the held-out score beyond its uncertainty.\n");
+                printf("Add it and refit: rsdctl model add-effect %s %s && rsdctl model fit %s\n"
+                       "(or let 'rsdctl model improve %s' run the loop)\n",
+                       json_str(res, "model"), verdict, json_str(res, "model"), json_str(res, "model"));
+        } else {
+                const cJSON *first = cJSON_GetArrayItem(cJSON_GetObjectItemCaseSensitive(res, "candidates"), 0);
+                char *why = str_escape(json_str(first, "reason") ? json_str(first, "reason") : "");
+                printf("Verdict: none. No candidate effect lowers the held-out score significantly.\n");
+                if (why && *why)
+                        printf("The best, %s: %s.\n", json_str(first, "effect") ? json_str(first, "effect") : "?", why);
+                free(why);
+        }
         if (json_str(res, "significance"))
                 printf("(%s)\n", json_str(res, "significance"));
         const cJSON *un = cJSON_GetObjectItemCaseSensitive(res, "unexplained");
@@ -887,6 +957,596 @@ int verb_model_diagnose(_unused_ int argc, char **argv) {
         if (arg_candidates)
                 cJSON_AddItemToObject(p, "candidates", string_list(arg_candidates));
         return run_model_job("model diagnose", "model.diagnose", "Diagnosing", argv[0], p, show_diagnose);
+}
+
+/* ---- improve: diagnose, add the verdict, refit, as one command ---- */
+
+/* The loop's state: the best fitted version so far and the split every fit of the loop uses. */
+typedef struct improve {
+        rpc_client *c;
+        const char *name;
+        int64_t version;            /* the best fitted version so far */
+        cJSON *scores;              /* its held-out scores */
+        cJSON *scenes, *val;        /* every scene of the split, and the held-out ones */
+        char gt[16];
+        int64_t max_pixels;
+        bool cancelled;             /* a job of the loop ended cancelled (Ctrl-C) */
+        char error[768];            /* why the loop stopped on an error (--json) */
+} improve;
+
+static double num_or_nan(const cJSON *o, const char *key) {
+        double v;
+        return json_num(o, key, &v) ? v : NAN;
+}
+
+static void add_num_or_null(cJSON *o, const char *key, double v) {
+        if (isfinite(v))
+                cJSON_AddNumberToObject(o, key, v);
+        else
+                cJSON_AddNullToObject(o, key);
+}
+
+static void improve_error(improve *im, const char *fmt, ...) __attribute__((format(printf, 2, 3)));
+static void improve_error(improve *im, const char *fmt, ...) {
+        va_list ap;
+        va_start(ap, fmt);
+        vsnprintf(im->error, sizeof(im->error), fmt, ap);
+        va_end(ap);
+        char *e = str_escape(im->error);
+        fprintf(stderr, "rsdctl: %s\n", e ? e : im->error);
+        free(e);
+}
+
+/* One call; an error goes to stderr and into im->error (with --json, stdout gets the loop's
+ * object, not the error object of call_failed()). */
+static int improve_call(improve *im, const char *method, cJSON *params, rpc_msg **ret) {
+        int r = rpc_call(im->c, method, params, ret);
+        if (r == 0)
+                return EXIT_OK;
+        if (r == RPC_ERR_DAEMON) {
+                improve_error(im, "%s: %s", method, im->c->err_message ? im->c->err_message : "error");
+                return EXIT_DAEMON;
+        }
+        improve_error(im, "%s: %s", method, im->c->errmsg[0] ? im->c->errmsg : strerror(-r));
+        return EXIT_CONNECT;
+}
+
+/* Starts a job and waits for it with a progress bar (Ctrl-C cancels it); *ret its result. */
+static int improve_job(improve *im, const char *method, cJSON *params, const char *what, const char *note,
+                       cJSON **ret) {
+        rpc_msg *m = NULL;
+        cJSON *final = NULL;
+        int r = improve_call(im, method, params, &m);
+        if (r != EXIT_OK)
+                return r;
+        int64_t job = json_int(m->result, "job_id", -1);
+        rpc_msg_free(m);
+        if (job <= 0) {
+                improve_error(im, "protocol error: %s returned no job_id", method);
+                return EXIT_CONNECT;
+        }
+        if (notes_enabled())
+                fprintf(stderr, "%s as job %" PRId64 "%s\n", note, job,
+                        progress_mode_pick(arg_progress, true) == PROGRESS_BAR ? ". Ctrl-C cancels." : "");
+        char title[96];
+        snprintf(title, sizeof(title), "model improve: %s job %" PRId64, what, job);
+        r = wait_job(im->c, job, title, JOB_SIGINT_CANCEL, &final);
+        if (r != EXIT_OK) {
+                snprintf(im->error, sizeof(im->error), "lost the connection while waiting for %s job %" PRId64,
+                         what, job);
+                return r;
+        }
+        const char *st = json_str(final, "state"), *err = json_str(final, "error");
+        if (!st || strcmp(st, "done") != 0) {
+                im->cancelled = st && strcmp(st, "cancelled") == 0;
+                improve_error(im, "%s job %" PRId64 " %s%s%s", what, job, st ? st : "ended", err ? ": " : "",
+                              err ? err : "");
+                cJSON_Delete(final);
+                return EXIT_DAEMON;
+        }
+        *ret = cJSON_DetachItemFromObjectCaseSensitive(final, "result");
+        cJSON_Delete(final);
+        if (!cJSON_IsObject(*ret)) {
+                cJSON_Delete(*ret);
+                *ret = NULL;
+                improve_error(im, "protocol error: %s job %" PRId64 " has no result", what, job);
+                return EXIT_CONNECT;
+        }
+        return EXIT_OK;
+}
+
+/* model.add_effect or model.remove_effect: the new (unfitted) version and its parent. */
+static int improve_change(improve *im, const char *method, const char *effect, int64_t *ret_version,
+                          int64_t *ret_parent) {
+        rpc_msg *m = NULL;
+        cJSON *p = name_params(im->name);
+        if (!p)
+                return oom();
+        cJSON_AddStringToObject(p, "effect", effect);
+        int r = improve_call(im, method, p, &m);
+        if (r != EXIT_OK)
+                return r;
+        *ret_version = json_int(m->result, "version", 0);
+        *ret_parent = json_int(m->result, "parent", 0);
+        rpc_msg_free(m);
+        if (*ret_version <= 0) {
+                improve_error(im, "protocol error: %s returned no version", method);
+                return EXIT_CONNECT;
+        }
+        return EXIT_OK;
+}
+
+/* Fits version of the model on the loop's split; *ret the job's result, with a score. */
+static int improve_fit(improve *im, int64_t version, const char *note, cJSON **ret) {
+        cJSON *p = name_params(im->name);
+        if (!p)
+                return oom();
+        cJSON_AddNumberToObject(p, "version", (double)version);
+        cJSON_AddItemToObject(p, "scenes", cJSON_Duplicate(im->scenes, 1));
+        cJSON_AddItemToObject(p, "val_scenes", cJSON_Duplicate(im->val, 1));
+        cJSON_AddStringToObject(p, "gt", im->gt);
+        if (im->max_pixels > 0)
+                cJSON_AddNumberToObject(p, "max_pixels", (double)im->max_pixels);
+        if (arg_samples > 0)
+                cJSON_AddNumberToObject(p, "samples", (double)arg_samples);
+        int r = improve_job(im, "model.fit", p, "fit", note, ret);
+        if (r != EXIT_OK)
+                return r;
+        if (!isfinite(num_or_nan(cJSON_GetObjectItemCaseSensitive(*ret, "scores"), "score"))) {
+                improve_error(im, "the fit of version %" PRId64 " (now version %" PRId64 ") has no held-out score",
+                              version, json_int(*ret, "version", 0));
+                cJSON_Delete(*ret);
+                *ret = NULL;
+                return EXIT_DAEMON;
+        }
+        return EXIT_OK;
+}
+
+/* The loop continues from a fitted version (a fit job's result or a model.get version). */
+static void improve_set_best(improve *im, int64_t version, const cJSON *scores) {
+        im->version = version;
+        cJSON_Delete(im->scores);
+        im->scores = cJSON_Duplicate(scores, 1);
+}
+
+static const char *sig4(double v, char *buf, size_t n) {
+        return fmt_sig(v, 4, buf, n);
+}
+
+static void improve_header(void) {
+        if (arg_legend)
+                printf("%-5s  %-20s  %10s  %10s  %10s    %-10s  %10s  %10s  %10s  %7s\n", "ROUND", "VERDICT", "GAIN",
+                       "LOWER_95", "BEFORE", "AFTER", "DROPOUT", "NOISE", "STATIC", "CHANGE");
+}
+
+/* A round as a row, as soon as it is known (a round takes a diagnosis and a fit). */
+static void improve_row(const cJSON *round) {
+        const cJSON *parts = cJSON_GetObjectItemCaseSensitive(round, "parts");
+        const char *verdict = json_str(round, "verdict");
+        double before = num_or_nan(round, "score_before"), after = num_or_nan(round, "score_after");
+        char b[8][32], change[32] = "-";
+        char *v = str_escape(verdict ? verdict : "none");
+        if (isfinite(before) && isfinite(after) && before > 0)
+                snprintf(change, sizeof(change), "%+.1f%%", 100 * (after - before) / before);
+        printf("%-5" PRId64 "  %-20s  %10s  %10s  %10s -> %-10s  %10s  %10s  %10s  %7s\n", json_int(round, "round", 0),
+               v ? v : "", sig4(num_or_nan(round, "gain"), b[0], 32), sig4(num_or_nan(round, "gain_lo"), b[1], 32),
+               sig4(before, b[2], 32), sig4(after, b[3], 32), sig4(num_or_nan(parts, "dropout"), b[4], 32),
+               sig4(num_or_nan(parts, "noise"), b[5], 32), sig4(num_or_nan(parts, "static"), b[6], 32), change);
+        fflush(stdout);
+        free(v);
+}
+
+/* "low_albedo_dropout, range_limit" of a JSON array of strings. */
+static const char *names_line(const cJSON *a, char *buf, size_t n) {
+        effects_line(a, buf, n);
+        if (!buf[0])
+                snprintf(buf, n, "none");
+        return buf;
+}
+
+static void improve_summary(const improve *im, const cJSON *out) {
+        const char *stopped = json_str(out, "stopped");
+        const cJSON *added = cJSON_GetObjectItemCaseSensitive(out, "effects_added");
+        double first = num_or_nan(out, "score_first"), last = num_or_nan(out, "score_last");
+        int rounds = cJSON_GetArraySize(cJSON_GetObjectItemCaseSensitive(out, "rounds"));
+        int n_added = cJSON_GetArraySize(added);
+        char eff[512], b[2][32], rel[48] = "";
+        if (!isfinite(first))
+                return;         /* it failed before there was a score: stderr said why */
+        if (isfinite(last) && first > 0)
+                snprintf(rel, sizeof(rel), " (%+.1f%%)", 100 * (last - first) / first);
+        const char *why = !stopped ? "?" :
+                          strcmp(stopped, "none") == 0 ? "none" :
+                          strcmp(stopped, "max_rounds") == 0 ? "max rounds" :
+                          strcmp(stopped, "no_improvement") == 0 ? "no improvement" : stopped;
+        const char *reason = strcmp(why, "none") == 0 ? NULL : json_str(out, "reason");
+        char *er = reason ? str_escape(reason) : NULL;
+        printf("\nSummary: %d round%s, %d effect%s added (%s); held-out score %s -> %s " SCORE_UNIT "%s; "
+               "stopped: %s%s%s%s\n", rounds, rounds == 1 ? "" : "s", n_added, n_added == 1 ? "" : "s",
+               names_line(added, eff, sizeof(eff)), sig4(first, b[0], 32), sig4(last, b[1], 32), rel, why,
+               er ? " (" : "", er ? er : "", er ? ")" : "");
+        free(er);
+        const cJSON *last_round = cJSON_GetArrayItem(cJSON_GetObjectItemCaseSensitive(out, "rounds"), rounds - 1);
+        if (!stopped || strcmp(stopped, "failed") == 0 || strcmp(stopped, "cancelled") == 0 || im->version <= 0)
+                return;
+        if (json_str(out, "removed_again"))
+                printf("The newest version, %s@%" PRId64 ", has the effects of the best one, %s@%" PRId64 ": rsdctl "
+                       "model history %s, rsdctl model report %s OUT.html\n", im->name, im->version, im->name,
+                       json_int(last_round, "version_before", 0), im->name, im->name);
+        else
+                printf("The newest version, %s@%" PRId64 ", is the best so far: rsdctl model history %s, "
+                       "rsdctl model report %s OUT.html\n", im->name, im->version, im->name, im->name);
+}
+
+/* The reason of a diagnosis without verdict, from its top-ranked candidate (and why that one
+ * is not significant, when the daemon says). */
+static void none_reason(const cJSON *diag, char *buf, size_t n) {
+        const cJSON *top = cJSON_GetArrayItem(cJSON_GetObjectItemCaseSensitive(diag, "candidates"), 0);
+        const char *why = json_str(top, "reason");
+        char b[2][32];
+        if (!top)
+                snprintf(buf, n, "no candidate effect is left to try (the model has them all, or --candidates "
+                         "named none it lacks)");
+        else
+                snprintf(buf, n, "no candidate effect lowers the held-out score significantly (the best, %s, gains "
+                         "%s " SCORE_UNIT ", lower end of its 95%% interval %s%s%s)",
+                         json_str(top, "effect") ? json_str(top, "effect") : "?",
+                         sig4(num_or_nan(top, "gain"), b[0], 32), sig4(num_or_nan(top, "gain_lo"), b[1], 32),
+                         why ? ": " : "", why ? why : "");
+}
+
+int verb_model_improve(_unused_ int argc, char **argv) {
+        const char *verb = "model improve";
+        improve im = {.name = argv[0], .max_pixels = arg_max_pixels};
+        int64_t max_rounds = arg_max_rounds > 0 ? arg_max_rounds : 3;
+        cJSON *opt_scenes = NULL, *opt_val = NULL, *out = NULL, *rounds, *added, *fit = NULL;
+        rpc_msg *mv = NULL, *ma = NULL;
+        char buf[1024], b[4][32];
+        int r;
+
+        if (strchr(im.name, '@'))
+                return usage_error(verb, "'%s': give the model's NAME, not a version (the loop starts from the "
+                                   "newest version)", im.name);
+        if (arg_scenes && arg_label)
+                return usage_error(verb, "give --scenes or --label, not both");
+        if (arg_scenes && !(opt_scenes = parse_id_list(verb, "--scenes", arg_scenes, &r)))
+                return r;
+        if (arg_val_scenes && !(opt_val = parse_id_list(verb, "--val-scenes", arg_val_scenes, &r))) {
+                cJSON_Delete(opt_scenes);
+                return r;
+        }
+        r = connect_for_job(&im.c);
+        if (r != EXIT_OK)
+                goto finish;
+
+        /* the model as it is; an unknown model is an error like for every model verb */
+        r = rpc_call(im.c, "model.get", name_params(im.name), &mv);
+        if (r != 0) {
+                r = call_failed(im.c, r);
+                goto finish;
+        }
+        const cJSON *v = mv->result;
+        if (strcmp(json_str(v, "kind") ? json_str(v, "kind") : "physical", "physical") != 0) {
+                fprintf(stderr, "rsdctl: model %s is a VAE: it is trained, not made of effects; the loop adds "
+                        "physical effects (rsdctl model compare %s scores it)\n", im.name, im.name);
+                r = EXIT_DAEMON;
+                goto finish;
+        }
+        out = cJSON_CreateObject();
+        if (!out) {
+                r = oom();
+                goto finish;
+        }
+        cJSON_AddStringToObject(out, "model", im.name);
+        rounds = cJSON_AddArrayToObject(out, "rounds");
+        added = cJSON_AddArrayToObject(out, "effects_added");
+        int64_t newest = json_int(v, "version", 0);
+        const cJSON *vfit;
+        if (!cJSON_IsTrue(cJSON_GetObjectItemCaseSensitive(v, "fitted"))) {
+                /* the newest version is not fitted: fit it first, on the scenes asked for */
+                cJSON *p = name_params(im.name);
+                if (!p) {
+                        r = oom();
+                        goto finish;
+                }
+                cJSON_AddNumberToObject(p, "version", (double)newest);
+                /* without a choice of scenes: the split of the fitted version it was made from (a
+                 * user's add-effect, say), so that its score compares with that version's */
+                int64_t from = json_int(v, "parent", 0);
+                for (int steps = 0; !opt_scenes && !opt_val && !arg_label && from > 0 && steps < 100000; steps++) {
+                        cJSON *q = name_params(im.name);
+                        if (!q) {
+                                cJSON_Delete(p);
+                                r = oom();
+                                goto finish;
+                        }
+                        cJSON_AddNumberToObject(q, "version", (double)from);
+                        r = improve_call(&im, "model.get", q, &ma);
+                        if (r != EXIT_OK) {
+                                cJSON_Delete(p);
+                                goto failed;
+                        }
+                        const cJSON *af = cJSON_GetObjectItemCaseSensitive(ma->result, "fit");
+                        if (cJSON_IsTrue(cJSON_GetObjectItemCaseSensitive(ma->result, "fitted")) && cJSON_IsObject(af)) {
+                                opt_scenes = cJSON_Duplicate(cJSON_GetObjectItemCaseSensitive(af, "train_scenes"), 1);
+                                opt_val = cJSON_Duplicate(cJSON_GetObjectItemCaseSensitive(af, "val_scenes"), 1);
+                                const cJSON *e;
+                                cJSON_ArrayForEach(e, opt_val)
+                                        cJSON_AddItemToArray(opt_scenes, cJSON_Duplicate(e, 1));
+                                if (!arg_gt && json_str(af, "gt"))
+                                        cJSON_AddStringToObject(p, "gt", json_str(af, "gt"));
+                                if (arg_max_pixels <= 0 && json_int(af, "max_pixels_per_scene", 0) > 0)
+                                        cJSON_AddNumberToObject(p, "max_pixels",
+                                                                (double)json_int(af, "max_pixels_per_scene", 0));
+                                if (notes_enabled())
+                                        fprintf(stderr, "Fitting version %" PRId64 " on the scenes of version %"
+                                                PRId64 ", holding out the same ones\n", newest, from);
+                                ma = rpc_msg_free(ma);
+                                break;
+                        }
+                        from = json_int(ma->result, "parent", 0);
+                        ma = rpc_msg_free(ma);
+                }
+                if (opt_scenes && cJSON_GetArraySize(opt_scenes) > 0) {
+                        cJSON_AddItemToObject(p, "scenes", opt_scenes);
+                        opt_scenes = NULL;
+                }
+                if (opt_val && cJSON_GetArraySize(opt_val) == 0) {
+                        cJSON_Delete(opt_val);
+                        opt_val = NULL;
+                }
+                if (arg_label)
+                        cJSON_AddStringToObject(p, "label", arg_label);
+                if (opt_val) {
+                        cJSON_AddItemToObject(p, "val_scenes", opt_val);
+                        opt_val = NULL;
+                }
+                if (arg_gt)
+                        cJSON_AddStringToObject(p, "gt", arg_gt);
+                if (arg_max_pixels > 0)
+                        cJSON_AddNumberToObject(p, "max_pixels", (double)arg_max_pixels);
+                if (arg_samples > 0)
+                        cJSON_AddNumberToObject(p, "samples", (double)arg_samples);
+                snprintf(buf, sizeof(buf), "Version %" PRId64 " of model %s is not fitted: fitting it first", newest,
+                         im.name);
+                r = improve_job(&im, "model.fit", p, "fit", buf, &fit);
+                if (r != EXIT_OK)
+                        goto failed;
+                cJSON_AddNumberToObject(out, "fitted_first", (double)json_int(fit, "version", 0));
+                vfit = cJSON_GetObjectItemCaseSensitive(fit, "fit");
+                improve_set_best(&im, json_int(fit, "version", 0), cJSON_GetObjectItemCaseSensitive(fit, "scores"));
+        } else {
+                if ((arg_scenes || arg_label || arg_val_scenes || arg_gt) && notes_enabled())
+                        fprintf(stderr, "rsdctl: note: version %" PRId64 " of model %s is fitted already; the loop "
+                                "keeps its scenes, held-out scenes and ground truth (--scenes, --label, "
+                                "--val-scenes and --gt choose them for a model whose newest version is not "
+                                "fitted)\n", newest, im.name);
+                cJSON_AddNullToObject(out, "fitted_first");
+                vfit = cJSON_GetObjectItemCaseSensitive(v, "fit");
+                improve_set_best(&im, newest, cJSON_GetObjectItemCaseSensitive(v, "scores"));
+        }
+        /* the split of the version the loop starts from, for every later fit */
+        const cJSON *train = cJSON_GetObjectItemCaseSensitive(vfit, "train_scenes"),
+                    *val = cJSON_GetObjectItemCaseSensitive(vfit, "val_scenes");
+        im.scenes = cJSON_Duplicate(train, 1);
+        im.val = cJSON_Duplicate(val, 1);
+        if (!cJSON_IsArray(im.scenes) || !cJSON_IsArray(im.val)) {
+                improve_error(&im, "version %" PRId64 " has no record of the scenes it was fitted on", im.version);
+                r = EXIT_DAEMON;
+                goto failed;
+        }
+        const cJSON *e;
+        cJSON_ArrayForEach(e, val)
+                cJSON_AddItemToArray(im.scenes, cJSON_Duplicate(e, 1));
+        snprintf(im.gt, sizeof(im.gt), "%s", json_str(vfit, "gt") ? json_str(vfit, "gt") : "proxy");
+        if (im.max_pixels <= 0)
+                im.max_pixels = json_int(vfit, "max_pixels_per_scene", 0);
+        double first = num_or_nan(im.scores, "score");
+        cJSON_AddNumberToObject(out, "start_version", (double)im.version);
+        cJSON_AddItemToObject(out, "train_scenes", cJSON_Duplicate(train, 1));
+        cJSON_AddItemToObject(out, "val_scenes", cJSON_Duplicate(val, 1));
+        add_num_or_null(out, "score_first", first);
+        if (cJSON_GetArraySize(val) == 0 || !isfinite(first)) {
+                improve_error(&im, "version %" PRId64 " of model %s has no held-out score (it was fitted without a "
+                              "held-out scene): the loop compares held-out scores; fit it on two or more scenes",
+                              im.version, im.name);
+                r = EXIT_DAEMON;
+                goto failed;
+        }
+        if (!arg_json) {
+                char tr[256], va[256];
+                printf("Model %s version %" PRId64 ": held-out score %s " SCORE_UNIT " (dropout %s, noise %s; "
+                       "static %s, not in the score)\n", im.name, im.version, sig4(first, b[0], 32),
+                       fmt_score(im.scores, "score_dropout", b[1], 32), fmt_score(im.scores, "score_noise", b[2], 32),
+                       fmt_score(im.scores, "score_static", b[3], 32));
+                printf("Every fit trains on scenes %s and holds out scenes %s (gt %s). Scores in " SCORE_UNIT
+                       "; GAIN and\nLOWER_95 (the lower end of its 95%% interval) from the diagnosis; DROPOUT, NOISE, "
+                       "STATIC: the parts of AFTER.\n\n", ids_line(train, tr, sizeof(tr)), ids_line(val, va, sizeof(va)),
+                       im.gt);
+                improve_header();
+        }
+
+        const char *stopped = "max_rounds";
+        char reason[768];
+        snprintf(reason, sizeof(reason), "%" PRId64 " round%s run (--max-rounds); run it again to go on", max_rounds,
+                 max_rounds == 1 ? "" : "s");
+        for (int64_t i = 1; i <= max_rounds; i++) {
+                cJSON *diag = NULL, *p;
+                double before = num_or_nan(im.scores, "score");
+                if (got_signal) {
+                        im.cancelled = true;
+                        improve_error(&im, "interrupted before round %" PRId64, i);
+                        r = EXIT_DAEMON;
+                        goto failed;
+                }
+                /* diagnose the best version so far */
+                p = name_params(im.name);
+                if (!p) {
+                        r = oom();
+                        goto failed;
+                }
+                cJSON_AddNumberToObject(p, "version", (double)im.version);
+                if (arg_max_pixels > 0)
+                        cJSON_AddNumberToObject(p, "max_pixels", (double)arg_max_pixels);
+                if (arg_candidates)
+                        cJSON_AddItemToObject(p, "candidates", string_list(arg_candidates));
+                snprintf(buf, sizeof(buf), "Round %" PRId64 ": diagnosing model %s version %" PRId64, i, im.name,
+                         im.version);
+                r = improve_job(&im, "model.diagnose", p, "diagnose", buf, &diag);
+                if (r != EXIT_OK)
+                        goto failed;
+                const char *verdict = json_str(diag, "verdict");
+                const cJSON *cands = cJSON_GetObjectItemCaseSensitive(diag, "candidates"), *cand = NULL, *c;
+                cJSON_ArrayForEach(c, cands)
+                        if (verdict && json_str(c, "effect") && strcmp(json_str(c, "effect"), verdict) == 0) {
+                                cand = c;
+                                break;
+                        }
+                if (!cand)
+                        cand = cJSON_GetArrayItem(cands, 0);
+                cJSON *round = cJSON_CreateObject();
+                cJSON_AddItemToArray(rounds, round);
+                cJSON_AddNumberToObject(round, "round", (double)i);
+                if (verdict)
+                        cJSON_AddStringToObject(round, "verdict", verdict);
+                else
+                        cJSON_AddNullToObject(round, "verdict");
+                if (json_str(cand, "effect"))
+                        cJSON_AddStringToObject(round, "candidate", json_str(cand, "effect"));
+                else
+                        cJSON_AddNullToObject(round, "candidate");
+                add_num_or_null(round, "gain", num_or_nan(cand, "gain"));
+                add_num_or_null(round, "gain_lo", num_or_nan(cand, "gain_lo"));
+                cJSON_AddNumberToObject(round, "version_before", (double)im.version);
+                add_num_or_null(round, "score_before", before);
+                if (!verdict) {
+                        cJSON_AddNullToObject(round, "score_after");
+                        cJSON_AddNullToObject(round, "parts");
+                        none_reason(diag, reason, sizeof(reason));
+                        if (!arg_json) {
+                                improve_row(round);
+                                char *es = str_escape(reason), *sg = str_escape(json_str(diag, "significance"));
+                                printf("\nverdict: none: %s\n", es ? es : "");
+                                if (sg && *sg)
+                                        printf("(%s)\n", sg);
+                                free(es);
+                                free(sg);
+                        }
+                        cJSON_Delete(diag);
+                        stopped = "none";
+                        break;
+                }
+                char effect[128];
+                snprintf(effect, sizeof(effect), "%s", verdict);
+                cJSON_Delete(diag);
+
+                /* add it: a new version of the newest one, which must be the one diagnosed */
+                int64_t added_version, parent;
+                r = improve_change(&im, "model.add_effect", effect, &added_version, &parent);
+                if (r != EXIT_OK)
+                        goto failed;
+                if (parent != im.version) {
+                        improve_error(&im, "model %s changed meanwhile: add-effect %s made version %" PRId64 " from "
+                                      "version %" PRId64 ", not from version %" PRId64 "; the loop stops", im.name,
+                                      effect, added_version, parent, im.version);
+                        r = EXIT_DAEMON;
+                        goto failed;
+                }
+                cJSON_AddNumberToObject(round, "version_added", (double)added_version);
+
+                /* refit on the same split; keep it only if the held-out score fell */
+                cJSON *fitted = NULL;
+                snprintf(buf, sizeof(buf), "Round %" PRId64 ": fitting model %s version %" PRId64 " (add-effect %s)",
+                         i, im.name, added_version, effect);
+                r = improve_fit(&im, added_version, buf, &fitted);
+                if (r != EXIT_OK)
+                        goto failed;
+                const cJSON *sc = cJSON_GetObjectItemCaseSensitive(fitted, "scores");
+                double after = num_or_nan(sc, "score");
+                int64_t fitted_version = json_int(fitted, "version", 0);
+                cJSON_AddNumberToObject(round, "version_fitted", (double)fitted_version);
+                add_num_or_null(round, "score_after", after);
+                cJSON *parts = cJSON_AddObjectToObject(round, "parts");
+                add_num_or_null(parts, "dropout", num_or_nan(sc, "score_dropout"));
+                add_num_or_null(parts, "noise", num_or_nan(sc, "score_noise"));
+                add_num_or_null(parts, "static", num_or_nan(sc, "score_static"));
+                add_num_or_null(round, "crps_m_after", num_or_nan(sc, "crps_m"));
+                bool lower = after < before;
+                cJSON_AddBoolToObject(round, "kept", lower);
+                if (!arg_json)
+                        improve_row(round);
+                if (lower) {
+                        improve_set_best(&im, fitted_version, sc);
+                        cJSON_AddItemToArray(added, cJSON_CreateString(effect));
+                        cJSON_Delete(fitted);
+                        continue;
+                }
+                cJSON_Delete(fitted);
+
+                /* it did not help: remove it again and refit, so that the newest version is the best one */
+                stopped = "no_improvement";
+                snprintf(reason, sizeof(reason), "adding %s did not lower the held-out score: %s -> %s "
+                         SCORE_UNIT, effect, sig4(before, b[0], 32), sig4(after, b[1], 32));
+                if (!arg_json)
+                        printf("\n%s; removing it again and refitting on the same split.\n", reason);
+                int64_t removed_version;
+                r = improve_change(&im, "model.remove_effect", effect, &removed_version, &parent);
+                if (r != EXIT_OK)
+                        goto failed;
+                cJSON_AddNumberToObject(round, "version_removed", (double)removed_version);
+                snprintf(buf, sizeof(buf), "Fitting model %s version %" PRId64 " (remove-effect %s)", im.name,
+                         removed_version, effect);
+                r = improve_fit(&im, removed_version, buf, &fitted);
+                if (r != EXIT_OK)
+                        goto failed;
+                sc = cJSON_GetObjectItemCaseSensitive(fitted, "scores");
+                cJSON_AddNumberToObject(round, "version_refitted", (double)json_int(fitted, "version", 0));
+                add_num_or_null(round, "score_refitted", num_or_nan(sc, "score"));
+                cJSON_AddStringToObject(out, "removed_again", effect);
+                improve_set_best(&im, json_int(fitted, "version", 0), sc);
+                size_t len = strlen(reason);
+                snprintf(reason + len, sizeof(reason) - len, "; removed it again (version %" PRId64 ") and refitted "
+                         "(version %" PRId64 ", score %s)", removed_version, im.version,
+                         sig4(num_or_nan(sc, "score"), b[0], 32));
+                if (!arg_json)
+                        printf("Back at the effects of version %" PRId64 ": version %" PRId64 ", held-out score %s "
+                               SCORE_UNIT ".\n", json_int(round, "version_before", 0), im.version,
+                               sig4(num_or_nan(sc, "score"), b[0], 32));
+                cJSON_Delete(fitted);
+                break;
+        }
+        r = strcmp(stopped, "no_improvement") == 0 ? EXIT_DAEMON : EXIT_OK;
+        cJSON_AddStringToObject(out, "stopped", stopped);
+        cJSON_AddStringToObject(out, "reason", reason);
+        goto report;
+
+failed:
+        if (!out)
+                goto finish;
+        cJSON_AddStringToObject(out, "stopped", im.cancelled ? "cancelled" : "failed");
+        cJSON_AddStringToObject(out, "reason", im.error);
+        cJSON_AddStringToObject(out, "error", im.error);
+report:
+        cJSON_AddNumberToObject(out, "version", (double)im.version);
+        add_num_or_null(out, "score_last", num_or_nan(im.scores, "score"));
+        if (!cJSON_GetObjectItemCaseSensitive(out, "removed_again"))
+                cJSON_AddNullToObject(out, "removed_again");
+        if (arg_json)
+                print_json(out);
+        else
+                improve_summary(&im, out);
+finish:
+        cJSON_Delete(out);
+        cJSON_Delete(fit);
+        cJSON_Delete(opt_scenes);
+        cJSON_Delete(opt_val);
+        cJSON_Delete(im.scores);
+        cJSON_Delete(im.scenes);
+        cJSON_Delete(im.val);
+        rpc_msg_free(mv);
+        rpc_msg_free(ma);
+        rpc_client_free(im.c);
+        return r;
 }
 
 /* ---- report ---- */

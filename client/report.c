@@ -368,9 +368,21 @@ static numstr num_unit(double v, const char *unit) {
         return r;
 }
 
-/* "12.3 mm" of a scores object's CRPS. */
+/* The held-out score: the model's excess negative log-likelihood over what the measurements
+ * allow, nats per pixel-frame, with 4 significant digits ("0.009111"). Its parts the same way. */
+#define SCORE_UNIT "nats per pixel-frame"
+
 static numstr num_score(const cJSON *scores) {
-        return num_mm(jnum(scores, "score"));
+        return num(jnum(scores, "score"), 4);
+}
+
+static numstr num_part(const cJSON *scores, const char *key) {
+        return num(jnum(scores, key), 4);
+}
+
+/* "12.3 mm" of a scores object's CRPS (metres). */
+static numstr num_crps(const cJSON *scores) {
+        return num_mm(jnum(scores, "crps_m"));
 }
 
 /* "2026-12-12T23:16:38.123Z" → "2026-12-12 23:16:38 UTC"; anything else escaped as it is. */
@@ -617,8 +629,14 @@ static void write_head(const report *rp) {
 }
 
 static void scores_header(FILE *f, const char *first) {
-        hf(f, "<tr><th class=\"l\">%s</th><th title=\"continuous ranked probability score, mean per "
-              "pixel-frame; lower is better\">CRPS</th><th title=\"nats per pixel-frame\">joint NLL</th>"
+        hf(f, "<tr><th class=\"l\">%s</th><th title=\"held-out excess negative log-likelihood over what the "
+              "measurements allow, " SCORE_UNIT "; lower is better, about 0 for a model that describes the "
+              "frames\">score</th><th title=\"the dropout (Bernoulli) part of the score\">dropout part</th>"
+              "<th title=\"the depth-noise part of the score (temporal spread of valid pixels)\">noise part</th>"
+              "<th title=\"static offset of a pixel's mean from the ground truth, same units; not part of the "
+              "score\">static</th>"
+              "<th title=\"continuous ranked probability score of sampled frames, mean per pixel-frame; lower is "
+              "better\">CRPS</th><th title=\"nats per pixel-frame\">joint NLL</th>"
               "<th title=\"dropout log-loss, nats per pixel-frame\">log-loss</th><th>Brier</th>"
               "<th title=\"expected calibration error of the dropout probability\">ECE</th>"
               "<th>dropout obs. / pred.</th><th>z mean / std</th>"
@@ -634,9 +652,11 @@ static void scores_row(FILE *f, const char *label, double scene, const cJSON *s)
                 ht(f, label);
         else
                 hf(f, "scene %s", num_int(scene).s);
-        hf(f, "</td><td>%s</td><td>%s</td><td>%s</td><td>%s</td><td>%s</td><td>%s</td><td>%s / %s</td>"
+        hf(f, "</td><td><b>%s</b></td><td>%s</td><td>%s</td><td class=\"muted\">%s</td>", num_score(s).s,
+           num_part(s, "score_dropout").s, num_part(s, "score_noise").s, num_part(s, "score_static").s);
+        hf(f, "<td>%s</td><td>%s</td><td>%s</td><td>%s</td><td>%s</td><td>%s</td><td>%s / %s</td>"
               "<td>%s</td><td>%s</td></tr>\n",
-           num_score(s).s, num(jnum(s, "nll_joint"), 4).s, num(jnum(s, "logloss"), 4).s,
+           num_crps(s).s, num(jnum(s, "nll_joint"), 4).s, num(jnum(s, "logloss"), 4).s,
            num(jnum(s, "brier"), 3).s, num(jnum(s, "ece"), 3).s,
            num_pair(num_pct, jnum(s, "obs_dropout"), jnum(s, "pred_dropout")).s,
            num(jnum(s, "z_mean"), 3).s, num(jnum(s, "z_std"), 3).s,
@@ -656,7 +676,7 @@ static void write_summary(const report *rp) {
         const cJSON *scores = headline_scores(rp, &from_cmp);
         fputs("<dl class=\"kv\">\n<dt>Held-out score</dt><dd>", f);
         if (isfinite(jnum(scores, "score"))) {
-                hf(f, "<span class=\"headline\">%s</span> CRPS per pixel-frame (lower is better)", num_score(scores).s);
+                hf(f, "<span class=\"headline\">%s</span> " SCORE_UNIT, num_score(scores).s);
                 if (from_cmp) {
                         fputs(", scenes ", f);
                         put_int_list(f, jarr(rp->comparison, "scenes"));
@@ -666,6 +686,11 @@ static void write_summary(const report *rp) {
                                    num_int(cv).s);
                 } else
                         fputs(", stored with the model", f);
+                hf(f, "<br>= dropout %s + noise %s <span class=\"muted\">(static offset %s, not in the score; "
+                      "CRPS %s)</span><br><span class=\"muted\">The held-out excess NLL: lower is better, about 0 "
+                      "when the model describes the held-out frames as well as they can be described.</span>",
+                   num_part(scores, "score_dropout").s, num_part(scores, "score_noise").s,
+                   num_part(scores, "score_static").s, num_crps(scores).s);
         } else
                 fputs("<span class=\"muted\">" NOT_YET "</span>", f);
         fputs("</dd>\n<dt>Model</dt><dd>", f);
@@ -677,6 +702,13 @@ static void write_summary(const report *rp) {
                 ht(f, change);
                 fputs("</i>", f);
         }
+        const char *mkind = jstr(m, "kind");
+        fputs("</dd>\n<dt>Kind</dt><dd>", f);
+        ht_or_dash(f, mkind);
+        if (mkind && strcmp(mkind, "vae") == 0)
+                fputs(" <span class=\"muted\">(a learned generator)</span>", f);
+        else if (mkind && strcmp(mkind, "physical") == 0)
+                fputs(" <span class=\"muted\">(named physical effects)</span>", f);
         fputs("</dd>\n<dt>Camera</dt><dd>", f);
         ht_or_dash(f, jstr(m, "camera"));
         fputs("</dd>\n<dt>Effects</dt><dd>", f);
@@ -695,9 +727,11 @@ static void write_summary(const report *rp) {
                 const cJSON *it;
                 cJSON_ArrayForEach(it, per_scene)
                         scores_row(f, NULL, jnum(it, "scene"), jobj(it, "scores"));
-                fputs("</table></div>\n<p class=\"muted\">CRPS in depth space with a dropout as the value 0; "
-                      "NLL and log-loss in nats; z = (measured − predicted mean) / predicted σ should have "
-                      "mean 0 and std 1.</p>\n", f);
+                fputs("</table></div>\n<p class=\"muted\">Score and its parts in " SCORE_UNIT ": score = dropout "
+                      "part + noise part; the static offset is shown for information (a median proxy ground truth "
+                      "absorbs static errors). CRPS in depth space with a dropout as the value 0; NLL and log-loss "
+                      "in nats; z = (measured − predicted mean) / predicted σ should have mean 0 and std 1.</p>\n",
+                      f);
         }
         fputs("</section>\n", f);
 }
@@ -712,7 +746,7 @@ static void write_history_chart(FILE *f, const cJSON *const *v, int n, double cu
         double lo = INFINITY, hi = -INFINITY;
         int n_scored = 0;
         for (int i = 0; i < n; i++) {
-                double s = jnum(jobj(v[i], "scores"), "score") * 1e3;
+                double s = jnum(jobj(v[i], "scores"), "score");
                 if (isfinite(s)) {
                         lo = fmin(lo, s);
                         hi = fmax(hi, s);
@@ -727,7 +761,7 @@ static void write_history_chart(FILE *f, const cJSON *const *v, int n, double cu
                 bool nonneg = lo >= 0;
                 double pad = (hi - lo) * 0.15;
                 if (!(pad > 0))
-                        pad = fabs(hi) * 0.1 + 1e-3;
+                        pad = fabs(hi) * 0.1 + 1e-4;
                 lo -= pad;
                 hi += pad;
                 if (nonneg && lo < 0)
@@ -742,7 +776,7 @@ static void write_history_chart(FILE *f, const cJSON *const *v, int n, double cu
                    (x0 + x1) / 2, (y0 + y1) / 2);
         hf(f, "<path class=\"axis\" d=\"M%.1f %.1fV%.1fH%.1f\"/>\n", x0, y0, y1, x1);
         hf(f, "<text x=\"18\" y=\"%.1f\" transform=\"rotate(-90 18 %.1f)\" text-anchor=\"middle\">"
-              "held-out CRPS, mm (lower is better)</text>\n",
+              "score, " SCORE_UNIT "</text>\n",
            (y0 + y1) / 2, (y0 + y1) / 2);
         hf(f, "<text x=\"%.1f\" y=\"%d\" text-anchor=\"middle\">model version, and the change that made it</text>\n",
            (x0 + x1) / 2, HIST_H - 8);
@@ -783,17 +817,18 @@ static void write_history_chart(FILE *f, const cJSON *const *v, int n, double cu
                 hf(f, "<polyline fill=\"none\" stroke=\"%s\" stroke-width=\"2.5\" stroke-linejoin=\"round\" points=\"",
                    HISTORY_COLOR);
                 for (int i = 0; i < n; i++) {
-                        double s = jnum(jobj(v[i], "scores"), "score") * 1e3;
+                        double s = jnum(jobj(v[i], "scores"), "score");
                         if (isfinite(s))
                                 hf(f, "%.1f,%.1f ", n > 1 ? inner0 + i * spacing : (inner0 + inner1) / 2,
                                    axmap(&ya, s));
                 }
                 fputs("\"/>\n", f);
                 for (int i = 0; i < n; i++) {
-                        double s = jnum(jobj(v[i], "scores"), "score");
-                        if (!isfinite(s * 1e3))
+                        const cJSON *sc = jobj(v[i], "scores");
+                        double s = jnum(sc, "score");
+                        if (!isfinite(s))
                                 continue;
-                        double x = n > 1 ? inner0 + i * spacing : (inner0 + inner1) / 2, y = axmap(&ya, s * 1e3);
+                        double x = n > 1 ? inner0 + i * spacing : (inner0 + inner1) / 2, y = axmap(&ya, s);
                         hf(f, "<circle cx=\"%.1f\" cy=\"%.1f\" r=\"5\" fill=\"%s\" stroke=\"#fff\" stroke-width=\"1.5\">"
                               "<title>v%s", x, y, HISTORY_COLOR, num_int(jnum(v[i], "version")).s);
                         const char *change = jstr(v[i], "change");
@@ -802,13 +837,106 @@ static void write_history_chart(FILE *f, const cJSON *const *v, int n, double cu
                                 ht(f, change);
                                 fputs(")", f);
                         }
-                        hf(f, ": %s</title></circle>\n", num_mm(s).s);
+                        hf(f, ": %s " SCORE_UNIT " (dropout %s, noise %s)</title></circle>\n", num(s, 4).s,
+                           num_part(sc, "score_dropout").s, num_part(sc, "score_noise").s);
                         if (n_scored <= 16)
                                 hf(f, "<text class=\"small\" x=\"%.1f\" y=\"%.1f\" text-anchor=\"middle\">%s</text>\n",
-                                   x, y - 10, num(s * 1e3, 3).s);
+                                   x, y - 10, num_short(s, 3).s);
                 }
         }
         fputs("</svg>\n", f);
+}
+
+/* ---- rounds of the loop ---- */
+
+static const cJSON *find_version(const cJSON *const *v, int n, double version) {
+        for (int i = 0; isfinite(version) && i < n; i++)
+                if (jnum(v[i], "version") == version)
+                        return v[i];
+        return NULL;
+}
+
+/* The nearest fitted version at or above x in its parent chain (add-effect may start from an
+ * unfitted version). */
+static const cJSON *fitted_ancestor(const cJSON *const *v, int n, const cJSON *x) {
+        for (int steps = 0; x && steps <= n; steps++) {
+                if (jbool(x, "fitted") == 1)
+                        return x;
+                x = find_version(v, n, jnum(x, "parent"));
+        }
+        return NULL;
+}
+
+/* The rounds of the noise-model loop, reconstructed from the history (so they show whether
+ * rsdctl model improve ran them or a user did by hand): each version made by "add-effect X"
+ * and the first fitted version made from it; the score before is that of the fitted version
+ * the effect was added to, after that of the fit. A later "remove-effect X" of that fit marks
+ * the round as undone. */
+static void write_rounds(FILE *f, const cJSON *const *v, int n) {
+        int rounds = 0;
+        fputs("<div id=\"rounds\">\n<h3>Rounds of the loop</h3>\n", f);
+        for (int i = 0; i < n; i++) {
+                const char *change = jstr(v[i], "change");
+                if (!change || strncmp(change, "add-effect ", 11) != 0)
+                        continue;
+                if (rounds++ == 0)
+                        fputs("<div class=\"scroll\"><table>\n<tr><th>round</th><th class=\"l\">effect added</th>"
+                              "<th>versions</th><th title=\"" SCORE_UNIT "\">score before</th><th>score after</th>"
+                              "<th>change</th><th>dropout part</th><th>noise part</th>"
+                              "<th title=\"not part of the score\">static</th><th class=\"l\">note</th></tr>\n", f);
+                const char *effect = change + 11;
+                const cJSON *before = fitted_ancestor(v, n, find_version(v, n, jnum(v[i], "parent"))), *after = NULL;
+                for (int k = i + 1; k < n && !after; k++)
+                        if (jnum(v[k], "parent") == jnum(v[i], "version") && jbool(v[k], "fitted") == 1)
+                                after = v[k];
+                const cJSON *sb = jobj(before, "scores"), *sa = jobj(after, "scores");
+                double b = jnum(sb, "score"), a = jnum(sa, "score");
+                bool undone = false;
+                for (int k = 0; after && k < n; k++) {
+                        const char *ck = jstr(v[k], "change");
+                        if (ck && strncmp(ck, "remove-effect ", 14) == 0 && strcmp(ck + 14, effect) == 0 &&
+                            jnum(v[k], "parent") == jnum(after, "version"))
+                                undone = true;
+                }
+                bool worse = isfinite(a) && isfinite(b) && !(a < b);
+                hf(f, "<tr%s><td>%d</td><td class=\"l\"><b>", worse ? " class=\"hot\"" : "", rounds);
+                ht(f, effect);
+                hf(f, "</b></td><td>v%s \u2192 v%s</td><td>%s</td><td><b>%s</b></td><td>", num_int(jnum(before, "version")).s,
+                   after ? num_int(jnum(after, "version")).s : num_int(jnum(v[i], "version")).s, num_score(sb).s,
+                   after ? num_score(sa).s : "not fitted yet");
+                if (isfinite(a) && isfinite(b)) {
+                        fputs(num_signed(a - b, 3).s, f);
+                        if (b > 0)
+                                hf(f, " (%s%%)", num_signed(100 * (a - b) / b, 3).s);
+                } else
+                        fputs(DASH, f);
+                hf(f, "</td><td>%s</td><td>%s</td><td class=\"muted\">%s</td><td class=\"l\">",
+                   num_part(sa, "score_dropout").s, num_part(sa, "score_noise").s, num_part(sa, "score_static").s);
+                const char *sep = "";
+                const cJSON *vb = jarr(before, "val_scenes"), *va = jarr(after, "val_scenes");
+                if (vb && va && !cJSON_Compare(vb, va, true)) {
+                        fputs("<span class=\"warn\">other held-out scenes: not comparable</span>", f);
+                        sep = "; ";
+                }
+                if (worse) {
+                        hf(f, "%sdid not lower the score", sep);
+                        sep = "; ";
+                }
+                if (undone)
+                        hf(f, "%sremoved again", sep);
+                else if (!*sep)
+                        fputs(DASH, f);
+                fputs("</td></tr>\n", f);
+        }
+        if (rounds)
+                fputs("</table></div>\n<p class=\"muted\">Each round: an effect added (model add-effect, by the "
+                      "diagnosis's verdict or by hand) and the version fitted; the score before is that of the "
+                      "fitted version it was added to, both on the held-out scenes of the fit. Change: score after "
+                      "\u2212 score before, " SCORE_UNIT ".</p>\n", f);
+        else
+                note(f, "No effect has been added to this model yet (model diagnose names the missing one; model "
+                        "add-effect and model fit, or model improve, add it).");
+        fputs("</div>\n", f);
 }
 
 static int write_history(const report *rp) {
@@ -825,8 +953,8 @@ static int write_history(const report *rp) {
                 const cJSON *it;
                 cJSON_ArrayForEach(it, versions)
                         v[i++] = it;
-                fputs("<p class=\"muted\">Held-out score of each fitted version (CRPS, lower is better). "
-                      "The dashed line marks the version this report is about.</p>\n", f);
+                fputs("<p class=\"muted\">Held-out score of each fitted version (excess NLL, " SCORE_UNIT ", "
+                      "lower is better). The dashed line marks the version this report is about.</p>\n", f);
         } else if (rp->model) {
                 /* No history: the model alone still makes a (one-point) chart. */
                 v = calloc(1, sizeof *v);
@@ -840,9 +968,10 @@ static int write_history(const report *rp) {
         write_history_chart(f, v, n, jnum(rp->model, "version"));
 
         if (n > 0) {
-                fputs("<table>\n<tr><th>version</th><th class=\"l\">change</th><th class=\"l\">effects</th>"
-                      "<th>fitted</th><th>CRPS</th><th>joint NLL</th><th>log-loss</th><th>ECE</th>"
-                      "<th class=\"l\">created</th></tr>\n", f);
+                fputs("<div class=\"scroll\"><table>\n<tr><th>version</th><th class=\"l\">change</th>"
+                      "<th class=\"l\">effects</th><th>fitted</th><th title=\"" SCORE_UNIT "\">score</th>"
+                      "<th>dropout part</th><th>noise part</th><th title=\"not part of the score\">static</th>"
+                      "<th>CRPS</th><th>ECE</th><th class=\"l\">created</th></tr>\n", f);
                 double current = jnum(rp->model, "version");
                 for (int i = n - 1; i >= 0; i--) {
                         const cJSON *s = jobj(v[i], "scores");
@@ -853,14 +982,18 @@ static int write_history(const report *rp) {
                         ht_or_dash(f, jstr(v[i], "change"));
                         fputs("</td><td class=\"l\">", f);
                         put_effects(f, jarr(v[i], "effects"), false);
-                        hf(f, "</td><td>%s</td><td>%s</td><td>%s</td><td>%s</td><td>%s</td><td class=\"l\">",
+                        hf(f, "</td><td>%s</td><td><b>%s</b></td><td>%s</td><td>%s</td><td class=\"muted\">%s</td>"
+                              "<td>%s</td><td>%s</td><td class=\"l\" style=\"white-space:nowrap\">",
                            fitted == 1 ? "yes" : fitted == 0 ? "no" : DASH, num_score(s).s,
-                           num(jnum(s, "nll_joint"), 4).s, num(jnum(s, "logloss"), 4).s, num(jnum(s, "ece"), 3).s);
-                        put_time(f, jstr(v[i], "created"));
+                           num_part(s, "score_dropout").s, num_part(s, "score_noise").s,
+                           num_part(s, "score_static").s, num_crps(s).s, num(jnum(s, "ece"), 3).s);
+                        put_time(f, jstr(v[i], "created_at") ? jstr(v[i], "created_at") : jstr(v[i], "created"));
                         fputs("</td></tr>\n", f);
                 }
-                fputs("</table>\n", f);
+                fputs("</table></div>\n", f);
         }
+        if (jsize(versions) > 0)
+                write_rounds(f, v, n);
         free(v);
         fputs("</section>\n", f);
         return 0;
@@ -1198,7 +1331,8 @@ static int write_diagnosis(const report *rp) {
         if (metric) {
                 fputs("Metric: ", f);
                 ht(f, metric);
-                hf(f, "; the model as it is scores %s. ", num(jnum(d, "base_nll"), 4).s);
+                hf(f, "; the model as it is scores %s. ",
+                   num(isfinite(jnum(d, "base_excess")) ? jnum(d, "base_excess") : jnum(d, "base_nll"), 4).s);
         }
         const char *sig = jstr(d, "significance");
         if (sig)
@@ -1235,8 +1369,14 @@ static int write_diagnosis(const report *rp) {
                                 hf(f, " <span class=\"muted\">\u00b1 %s</span>", num(jnum(c[i], "gain_se"), 2).s);
                         hf(f, "</td><td>%s</td><td class=\"l\">", num_signed(jnum(c[i], "gain_lo"), 3).s);
                         gain_bar(f, c[i], lo, hi);
-                        hf(f, "</td><td>%s</td><td class=\"doc\">",
-                           sgn == 1 ? "<b>yes</b>" : sgn == 0 ? "no" : DASH);
+                        fputs("</td><td class=\"l\">", f);
+                        fputs(sgn == 1 ? "<b>yes</b>" : sgn == 0 ? "no" : DASH, f);
+                        if (sgn == 0 && jstr(c[i], "reason")) {
+                                fputs("<br><span class=\"muted\">", f);
+                                ht(f, jstr(c[i], "reason"));
+                                fputs("</span>", f);
+                        }
+                        fputs("</td><td class=\"doc\">", f);
                         const cJSON *p;
                         int np = 0;
                         cJSON_ArrayForEach(p, jarr(c[i], "params")) {

@@ -9,8 +9,11 @@
  * page then says "not computed yet" (or shows a dash for a number) instead of failing.
  * Every string from doc is escaped; non-finite numbers never reach the page as "NaN".
  *
- * The page has the sections summary, history (SVG id "history-chart"), diagnosis, params,
- * calibration, tables and maps, each an element with that id. */
+ * The page has the sections summary, history (SVG id "history-chart", and the rounds of the
+ * loop reconstructed from the versions, id "rounds"), diagnosis, params, calibration, tables
+ * and maps, each an element with that id. The held-out score is the excess NLL in nats per
+ * pixel-frame (scores.score, with its parts score_dropout, score_noise and score_static);
+ * the CRPS (scores.crps_m) is shown beside it. */
 #pragma once
 #include <cJSON.h>
 #include <stddef.h>

@@ -48,6 +48,7 @@ const char *arg_job_state = NULL;
 const char *arg_camera = NULL, *arg_effects = NULL, *arg_candidates = NULL, *arg_params = NULL, *arg_gt = NULL;
 const char *arg_scenes = NULL, *arg_val_scenes = NULL;
 int64_t arg_samples = -1, arg_max_pixels = -1;
+int64_t arg_max_rounds = -1;
 int64_t arg_size = -1, arg_epochs = -1, arg_patience = -1, arg_batch = -1, arg_seed = -1;
 const char *arg_kind = NULL, *arg_name = NULL, *arg_config = NULL;
 const char *arg_generator = NULL, *arg_out = NULL, *arg_files_format = NULL;
@@ -353,6 +354,7 @@ enum {
         ARG_LASER_POWER,
         ARG_EXPOSURE,
         ARG_GAIN,
+        ARG_MAX_ROUNDS,
 };
 
 typedef struct option_def {
@@ -515,6 +517,23 @@ static const option_def model_diagnose_options[] = {
           "Try only these effects (default: every\nphysical effect of the library the model lacks)" },
         { "max-pixels", 0, required_argument, ARG_MAX_PIXELS, "N", "Pixels per scene (default 40000)" },
         MODEL_JOB_OPTIONS,
+};
+
+static const option_def model_improve_options[] = {
+        { "max-rounds", 0, required_argument, ARG_MAX_ROUNDS, "N",
+          "At most N rounds of diagnose, add, refit\n(1..100, default 3)" },
+        { "scenes", 0, required_argument, ARG_SCENES, "ID,...",
+          "First fit (when the newest version is not\nfitted): on these scenes (default: every\nprocessed scene)" },
+        { "label", 0, required_argument, ARG_LABEL, "LABEL", "First fit: on the processed scenes with this\nlabel" },
+        { "val-scenes", 0, required_argument, ARG_VAL_SCENES, "ID,...",
+          "First fit: hold out these scenes (default:\n20% of the scenes, chosen by a hash of their\nids)" },
+        { "gt", 0, required_argument, ARG_GT, "proxy|truth",
+          "First fit: against the proxy ground truth (the\ndefault) or the simulator's clean depth" },
+        { "max-pixels", 0, required_argument, ARG_MAX_PIXELS, "N",
+          "Pixels per training scene of the fits and the\ndiagnoses (default: as the version started\nfrom was fitted; 40000)" },
+        { "candidates", 0, required_argument, ARG_CANDIDATES, "LIST",
+          "Diagnose only these effects (default: every\nphysical effect of the library the model lacks)" },
+        { "samples", 0, required_argument, ARG_SAMPLES, "M", "Sampled frames per pixel for the CRPS\n(2..256, default 16)" },
 };
 
 static const option_def augment_run_options[] = {
@@ -767,7 +786,7 @@ static const verb verbs[] = {
                 .args = "",
                 .summary = "List noise models",
                 .description = "Lists the models with camera, newest version, newest fitted version, its held-out\n"
-                               "score and the effects.\n",
+                               "score (excess NLL, nats per pixel-frame) and the effects.\n",
         },
         {
                 .name = "model show", .run = verb_model_show, .min_args = 1, .max_args = 1,
@@ -812,12 +831,18 @@ static const verb verbs[] = {
                 .args = "NAME[@VERSION]",
                 .summary = "Score a model against measured frames",
                 .description =
-                        "Scores a version (NAME@3; default the newest) on held-out scenes: dropout log-loss, Brier and calibration\n"
-                        "error; depth-noise NLL, z-scores and |ln sigma ratio|; and the combined score, the\n"
-                        "CRPS with dropout as a point mass at 0 m, computed from sampled frames (so any\n"
-                        "generator is scored alike; lower is better). Shows the bins where the loss\n"
-                        "concentrates; --json has every stratified table and the calibration table; the\n"
-                        "error maps are in the report.\n",
+                        "Scores a version (NAME@3; default the newest) on held-out scenes. The score is the\n"
+                        "model's excess negative log-likelihood over what the measurements allow, in nats\n"
+                        "per pixel-frame (lower is better; about 0 when the model describes the frames as\n"
+                        "well as they can be described), the quantity 'model diagnose' ranks effects by; it\n"
+                        "is shown with its dropout and depth-noise parts, and the static offset of a pixel's\n"
+                        "mean from the ground truth apart (not in the score: a median proxy ground truth\n"
+                        "absorbs static errors). Then dropout log-loss, Brier and calibration error;\n"
+                        "depth-noise NLL, z-scores and |ln sigma ratio|; the CRPS in mm with dropout as a\n"
+                        "point mass at 0 m, computed from sampled frames (so any generator is scored\n"
+                        "alike); the scores per scene, and the bins where the loss concentrates. --json has\n"
+                        "every stratified table and the calibration table; the error maps are in the\n"
+                        "report.\n",
                 OPTIONS(model_compare_options),
         },
         {
@@ -829,24 +854,78 @@ static const verb verbs[] = {
                         "scenes and measures the gain in held-out likelihood (an honest ablation), with a\n"
                         "bootstrap over scene tiles for its uncertainty. Ranks the candidates, names the\n"
                         "one that helps significantly (the verdict, or none), shows the evidence and the\n"
-                        "residual structure no candidate explains.\n",
+                        "residual structure no candidate explains. The gain is in the units of the held-out\n"
+                        "score (nats per pixel-frame). 'model improve' runs diagnose, add-effect and fit in\n"
+                        "a loop.\n",
                 OPTIONS(model_diagnose_options),
+        },
+        {
+                .name = "model improve", .run = verb_model_improve, .min_args = 1, .max_args = 1,
+                .args = "NAME",
+                .summary = "Run the noise-model loop: diagnose, add the verdict, refit, repeat",
+                .description =
+                        "Runs the noise-model loop on model NAME with the single steps' jobs: if its newest\n"
+                        "version is not fitted, fits it first (--scenes or --label, --val-scenes, --gt);\n"
+                        "then, round after round: 'model diagnose' on the best version so far; if there is\n"
+                        "a verdict, 'model add-effect' with it and 'model fit' of the new version; the round\n"
+                        "counts when the held-out score fell.\n"
+                        "\n"
+                        "Every fit of the loop uses the split of the version it starts from: the same\n"
+                        "training scenes, the same held-out scenes (passed to the fit explicitly), the same\n"
+                        "ground truth and pixels per scene, so the scores before and after a round are\n"
+                        "measured on the same frames. The score is the held-out excess negative\n"
+                        "log-likelihood in nats per pixel-frame (lower is better; about 0 when the model\n"
+                        "describes the held-out frames as well as they can be described), the quantity the\n"
+                        "diagnosis ranks effects by.\n"
+                        "\n"
+                        "The loop stops when the diagnosis names no missing effect (verdict none: the reason\n"
+                        "is printed), after --max-rounds rounds, or when adding the verdict did not lower\n"
+                        "the held-out score. Then it says so (\"adding X did not lower the held-out score:\n"
+                        "A -> B\") and leaves the model at its best state: it removes the effect again\n"
+                        "('model remove-effect') and refits that version on the same split, so the newest\n"
+                        "version has the effects of the best one and every step stays in 'model history'\n"
+                        "(add-effect X, fit, remove-effect X, fit). Nothing is deleted.\n"
+                        "\n"
+                        "Prints a row per round: the verdict, its gain and the lower end of its 95%\n"
+                        "interval from the diagnosis, the score before -> after, the parts of the after\n"
+                        "score (DROPOUT + NOISE = AFTER; STATIC, the static offset, is not part of it) and\n"
+                        "the relative change; then one summary line: rounds, effects added, score first ->\n"
+                        "last and its relative change, and why it stopped (none, max rounds, no\n"
+                        "improvement). --json prints one object instead: {\"model\", \"version\" (the best,\n"
+                        "newest), \"start_version\", \"fitted_first\", \"train_scenes\", \"val_scenes\",\n"
+                        "\"score_first\", \"score_last\", \"rounds\": [{\"round\", \"verdict\" (null: none),\n"
+                        "\"candidate\", \"gain\", \"gain_lo\", \"score_before\", \"score_after\", \"parts\":\n"
+                        "{\"dropout\", \"noise\", \"static\"}, \"kept\", \"version_before\", \"version_added\",\n"
+                        "\"version_fitted\", ...}], \"stopped\" (\"none\", \"max_rounds\", \"no_improvement\",\n"
+                        "\"failed\", \"cancelled\"), \"reason\", \"effects_added\", \"removed_again\"}.\n"
+                        "\n"
+                        "Ctrl-C cancels the running job and stops the loop (the model keeps every version\n"
+                        "made so far). Exit status: 0 when the loop stopped on verdict none or after\n"
+                        "--max-rounds; 1 when adding a verdict did not lower the score (the model is left\n"
+                        "at its best state), when rsdd refused a step (an unknown model, a VAE, no held-out\n"
+                        "scene) or a job failed or was cancelled; 2 when rsdd cannot be reached. The report\n"
+                        "('model report') shows the rounds, whether run by this command or by hand.\n",
+                OPTIONS(model_improve_options),
         },
         {
                 .name = "model history", .run = verb_model_history, .min_args = 1, .max_args = 1,
                 .args = "NAME",
                 .summary = "Show every version and its held-out error",
-                .description = "Lists the versions with the change that made each and its held-out scores, and\n"
-                               "charts the score of the fitted versions: the error falling.\n",
+                .description = "Lists the versions with the change that made each and its held-out scores: the\n"
+                               "score (excess NLL, nats per pixel-frame) with its dropout and noise parts, the\n"
+                               "static offset (not in the score), the CRPS in mm, ECE and z std; and charts the\n"
+                               "score of the fitted versions: the error falling.\n",
         },
         {
                 .name = "model report", .run = verb_model_report, .min_args = 2, .max_args = 2,
                 .args = "NAME OUT.html",
                 .summary = "Write a self-contained HTML report of a model",
                 .description =
-                        "Writes one HTML page (no external files): the history chart, the diagnosis with its\n"
-                        "evidence plots, fitted parameters, calibration, stratified tables and error maps\n"
-                        "of the newest comparison.\n",
+                        "Writes one HTML page (no external files): the held-out score with its parts, the\n"
+                        "history chart, the rounds of the loop (each effect added and the fitted score\n"
+                        "before and after it, reconstructed from the versions, whether 'model improve' or a\n"
+                        "user made them), the diagnosis with its evidence plots, fitted parameters,\n"
+                        "calibration, stratified tables and error maps of the newest comparison.\n",
         },
         {
                 .name = "model export", .run = verb_model_export, .min_args = 2, .max_args = 2,
@@ -1440,6 +1519,10 @@ static int handle_option(int c, const char *vn) {
                 return 0;
         case ARG_SCENES:
                 arg_scenes = optarg;
+                return 0;
+        case ARG_MAX_ROUNDS:
+                if (parse_int(optarg, 1, 100, &arg_max_rounds) < 0)
+                        return usage_error(vn, "invalid --max-rounds '%s' (expected 1..100)", optarg);
                 return 0;
         case ARG_VAL_SCENES:
                 arg_val_scenes = optarg;

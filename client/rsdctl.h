@@ -54,6 +54,7 @@ extern const char *arg_scenes, *arg_val_scenes;             /* model: "ID,ID,...
 extern int64_t arg_size, arg_epochs, arg_patience, arg_batch, arg_seed;  /* train; -1: not given */
 extern const char *arg_kind, *arg_name, *arg_config;
 extern int64_t arg_samples, arg_max_pixels;    /* model; -1: not given */
+extern int64_t arg_max_rounds;                 /* model improve; -1: not given */
 extern const char *arg_generator, *arg_out, *arg_files_format; /* augment run */
 extern int64_t arg_per_scene;                  /* augment run; -1: not given */
 extern bool arg_follow;                        /* job log */
@@ -134,6 +135,7 @@ int verb_model_history(int argc, char **argv);
 int verb_model_fit(int argc, char **argv);
 int verb_model_compare(int argc, char **argv);
 int verb_model_diagnose(int argc, char **argv);
+int verb_model_improve(int argc, char **argv);
 int verb_model_report(int argc, char **argv);
 int verb_train_start(int argc, char **argv);
 int verb_model_export(int argc, char **argv);

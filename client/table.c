@@ -299,6 +299,26 @@ void table_set_precision(table *t, size_t column, int digits) {
                 t->precision[column] = digits;
 }
 
+void table_set_significant(table *t, size_t column, int digits) {
+        if (column < t->n_columns && digits > 0)
+                t->precision[column] = -digits;
+}
+
+char *fmt_sig(double v, int digits, char *buf, size_t n) {
+        if (digits < 1)
+                digits = 1;
+        if (!isfinite(v))
+                snprintf(buf, n, "-");
+        else if (v == 0)
+                snprintf(buf, n, "0");
+        else if (fabs(v) >= 1e-4 && fabs(v) < 1e6) {
+                int d = digits - 1 - (int)floor(log10(fabs(v)));
+                snprintf(buf, n, "%.*f", d < 0 ? 0 : d > 12 ? 12 : d, v);
+        } else
+                snprintf(buf, n, "%.*e", digits - 1, v);
+        return buf;
+}
+
 static cell *new_cell(table *t, table_cell_type type) {
         if (t->n_cells == t->cap) {
                 size_t cap = t->cap ? t->cap * 2 : 64;
@@ -435,7 +455,10 @@ static char *render(const table *t, const cell *c, size_t column) {
                 snprintf(b, sizeof(b), "%" PRId64, c->i);
                 break;
         case TABLE_DOUBLE:
-                snprintf(b, sizeof(b), "%.*f", t->precision[column], c->d);
+                if (t->precision[column] < 0)
+                        fmt_sig(c->d, -t->precision[column], b, sizeof(b));
+                else
+                        snprintf(b, sizeof(b), "%.*f", t->precision[column], c->d);
                 break;
         case TABLE_PERCENT:
                 fmt_percent(c->d, t->precision[column], b, sizeof(b));

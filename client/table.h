@@ -29,6 +29,9 @@ table *table_new(const char *header, ...) __attribute__((sentinel));
 table *table_free(table *t);
 /* Digits after the point for TABLE_DOUBLE cells of a column (default 2). */
 void table_set_precision(table *t, size_t column, int digits);
+/* digits significant digits instead ("0.01234", "-0.0002500", "3.100e-05"), for values
+ * whose magnitude varies, such as the held-out score in nats per pixel-frame. */
+void table_set_significant(table *t, size_t column, int digits);
 
 /* Cells fill rows left to right. All return 0 or -ENOMEM. */
 int table_add_empty(table *t);
@@ -48,6 +51,9 @@ int table_print(const table *t, FILE *f, bool legend);
 
 /* Formatting helpers; all return buf. */
 char *fmt_size(uint64_t bytes, char *buf, size_t n);           /* "12.3M" */
+/* digits significant digits, plain from 1e-4 to 1e6, else with an exponent; "-" when not
+ * finite. */
+char *fmt_sig(double v, int digits, char *buf, size_t n);
 char *fmt_duration(double seconds, char *buf, size_t n);       /* "1h 2min 3s", "6.3s" */
 char *fmt_clock(double seconds, char *buf, size_t n);          /* "1:02:03", "0:06" */
 /* A fraction as a percentage with digits decimals ("99.7%"), more when that would round a

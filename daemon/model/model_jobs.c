@@ -58,11 +58,24 @@ static int64_t *param_ids(const cJSON *p, const char *name, int *n) {
         return ids;
 }
 
+static int cmp_id(const void *a, const void *b) {
+        int64_t x = *(const int64_t *)a, y = *(const int64_t *)b;
+        return (x > y) - (x < y);
+}
+
+/* The ids picked, ascending (a split is a set: the same whatever order the scenes came in). */
 static cJSON *ids_json(const int64_t *ids, int n, const bool *pick, bool want) {
         cJSON *a = cJSON_CreateArray();
-        for (int i = 0; i < n; i++)
+        int64_t *v = malloc((size_t)(n > 0 ? n : 1) * sizeof(*v));
+        int m = 0;
+        for (int i = 0; v && i < n; i++)
                 if (!pick || pick[i] == want)
-                        cJSON_AddItemToArray(a, cJSON_CreateNumber((double)ids[i]));
+                        v[m++] = ids[i];
+        if (v)
+                qsort(v, (size_t)m, sizeof(*v), cmp_id);
+        for (int i = 0; v && i < m; i++)
+                cJSON_AddItemToArray(a, cJSON_CreateNumber((double)v[i]));
+        free(v);
         return a;
 }
 
@@ -142,6 +155,9 @@ static int scene_fit_data(rsd_job_ctx *c, const rsd_noise_scene *sc, const rsd_f
         rsd_stats st;
         char sid[32];
         int k = rsd_stats_acc_init(&acc, sc->width, sc->height, sc->cam.depth_scale);
+        if (k == 0 && (k = rsd_stats_acc_set_reference(&acc, sc->gt_m, sc->cam.fx * sc->cam.baseline_m,
+                                                       RSD_FIT_BAND_PX)) < 0)
+                rsd_stats_acc_done(&acc);
         if (k < 0)
                 return rsd_job_fail(c, k, "out of memory");
         frame_sink sink = {.prog = prog, .stats = &acc};
@@ -214,6 +230,7 @@ static int scene_compare(rsd_job_ctx *c, const rsd_generator *gen, const rsd_noi
         rsd_stats_acc sacc = {0};
         rsd_cmp_params cp;
         bool have_acc = false, have_sacc = false, have_res = false;
+        double fB = sc->cam.fx * sc->cam.baseline_m;
         int k;
 
         rsd_cmp_params_init(&cp);
@@ -230,8 +247,14 @@ static int scene_compare(rsd_job_ctx *c, const rsd_generator *gen, const rsd_noi
                         continue;
                 }
                 rsd_pixel_pred pp;
-                if (m && rsd_noise_model_predict(m, &sc->cam, &pf[i], -1, &pp) == 0)
+                if (m && rsd_noise_model_predict(m, &sc->cam, &pf[i], -1, &pp) == 0) {
                         rsd_cmp_pred_set_pixel(&pred, i, &pp);
+                        /* the likelihood's band split, so the score is the fit's (fit.h) */
+                        rsd_effect_ctx ec = {.cam = &sc->cam, .f = &pf[i], .z = pf[i].z, .fB = fB, .d = fB / pf[i].z};
+                        double q, v_in;
+                        if (rsd_pixel_pred_band(&pp, &ec, RSD_FIT_BAND_PX, &q, &v_in) == 0)
+                                rsd_cmp_pred_set_band(&pred, i, q, v_in);
+                }
         }
         if (gen->vae) {
                 /* no likelihood: the prediction is estimated from the generator's samples */
@@ -244,7 +267,8 @@ static int scene_compare(rsd_job_ctx *c, const rsd_generator *gen, const rsd_noi
                         goto out;
                 }
                 rsd_cmp_pred_done(&pred);
-                if ((k = rsd_cmp_pred_from_samples(&smp, 0, &pred)) < 0) {
+                if ((k = rsd_cmp_pred_from_samples(&smp, 0, &pred)) < 0 ||
+                    (k = rsd_cmp_pred_band_from_samples(&smp, sc->gt_m, fB, RSD_FIT_BAND_PX, 0, &pred)) < 0) {
                         k = rsd_job_fail(c, k, "out of memory");
                         goto out;
                 }
@@ -260,7 +284,8 @@ static int scene_compare(rsd_job_ctx *c, const rsd_generator *gen, const rsd_noi
                         goto out;
                 }
         }
-        if ((k = rsd_cmp_samples_finish(&smp, &cp)) < 0 || (k = rsd_cmp_acc_init(&acc, &pred, &smp, mask, &cp)) < 0) {
+        if ((k = rsd_cmp_samples_finish(&smp, &cp)) < 0 || (k = rsd_cmp_acc_init(&acc, &pred, &smp, mask, &cp)) < 0 ||
+            (k = rsd_cmp_acc_set_reference(&acc, sc->gt_m, fB, RSD_FIT_BAND_PX)) < 0) {
                 k = rsd_job_fail(c, k, "scene %" PRId64 ": cannot set up the comparison: %s", sc->id, strerror(-k));
                 goto out;
         }
@@ -271,6 +296,10 @@ static int scene_compare(rsd_job_ctx *c, const rsd_generator *gen, const rsd_noi
                         goto out;
                 }
                 have_sacc = true;
+                if ((k = rsd_stats_acc_set_reference(&sacc, sc->gt_m, fB, RSD_FIT_BAND_PX)) < 0) {
+                        k = rsd_job_fail(c, k, "out of memory");
+                        goto out;
+                }
         }
         frame_sink sink = {.prog = prog, .stats = d ? &sacc : NULL, .cmp = &acc, .depth_scale = sc->cam.depth_scale};
         k = rsd_noise_scene_frames(rsd_job_store(c), sc, on_frame, &sink);
@@ -420,7 +449,7 @@ static int job_scenes(rsd_job_ctx *c, int64_t **ret, int *ret_n) {
 }
 
 /* Deterministic split by scene (fit.h rsd_fit_split), "val_scenes" overriding it. */
-static int job_split(rsd_job_ctx *c, const int64_t *ids, int n, bool *is_val) {
+static int job_split(rsd_job_ctx *c, const int64_t *ids, int n, double def_frac, bool *is_val) {
         const cJSON *p = rsd_job_params(c);
         char (*sid)[24] = calloc((size_t)n, sizeof(*sid));
         const char **names = calloc((size_t)n, sizeof(*names));
@@ -444,7 +473,7 @@ static int job_split(rsd_job_ctx *c, const int64_t *ids, int n, bool *is_val) {
                 snprintf(vid[i], sizeof(vid[i]), "%" PRId64, val[i]);
                 val_names[i] = vid[i];
         }
-        k = rsd_fit_split(names, n, param_num(p, "val_fraction", 0.2), val_names, n_val, is_val);
+        k = rsd_fit_split(names, n, param_num(p, "val_fraction", def_frac), val_names, n_val, is_val);
         if (k == -ENOENT)
                 k = rsd_job_fail(c, k, "a validation scene is not among the scenes of the fit");
         else if (k < 0)
@@ -508,7 +537,7 @@ int rsd_model_fit_run(rsd_job_ctx *c) {
                 k = rsd_job_fail(c, -ENOMEM, "out of memory");
                 goto out;
         }
-        if ((k = job_split(c, ids, n, is_val)) < 0)
+        if ((k = job_split(c, ids, n, RSD_MODEL_FIT_VAL_FRACTION, is_val)) < 0)
                 goto out;
         for (int i = 0; i < n; i++)
                 if (is_val[i])
@@ -739,8 +768,8 @@ int rsd_model_job_scenes(rsd_job_ctx *c, int64_t **ret, int *ret_n) {
         return job_scenes(c, ret, ret_n);
 }
 
-int rsd_model_job_split(rsd_job_ctx *c, const int64_t *ids, int n, bool *is_val) {
-        return job_split(c, ids, n, is_val);
+int rsd_model_job_split(rsd_job_ctx *c, const int64_t *ids, int n, double def_frac, bool *is_val) {
+        return job_split(c, ids, n, def_frac, is_val);
 }
 
 int rsd_model_job_scene_load(rsd_job_ctx *c, int64_t id, rsd_noise_camera_kind kind, rsd_noise_scene *sc) {
@@ -801,10 +830,10 @@ static cJSON *curve_json(const rsd_diag_curve *cv) {
 static cJSON *diagnosis_json(rsd_job_ctx *c, const rsd_model_version *v, const rsd_diag_result *dr, const int64_t *ids, int n,
                              const bool *is_val) {
         cJSON *r = cJSON_CreateObject();
-        char sig[512];
+        char sig[1024];
         cJSON_AddStringToObject(r, "model", v->name);
         cJSON_AddNumberToObject(r, "version", v->version);
-        cJSON_AddStringToObject(r, "metric", "held-out joint NLL, nats per pixel-frame");
+        cJSON_AddStringToObject(r, "metric", "held-out excess NLL (the score of model.fit and model.compare), nats per pixel-frame");
         cJSON_AddStringToObject(r, "gt", gt_name(c));
         cJSON_AddItemToObject(r, "train_scenes", ids_json(ids, n, is_val, false));
         cJSON_AddItemToObject(r, "val_scenes", ids_json(ids, n, is_val, true));
@@ -817,11 +846,15 @@ static cJSON *diagnosis_json(rsd_job_ctx *c, const rsd_model_version *v, const r
         else
                 cJSON_AddNullToObject(r, "verdict");
         snprintf(sig, sizeof(sig),
-                 "a candidate is significant when the 2.5%% quantile of its gain over %d bootstrap resamples of "
-                 "%d blocks (scene x %dx%d px tiles of the held-out scenes) is above 0 and the gain exceeds "
-                 "%.3g nats per pixel-frame; the verdict is the top-ranked candidate if it is significant",
-                 dr->n_boot, dr->n_blocks, dr->tile, dr->tile, dr->min_gain);
+                 "a candidate is significant when (1) the 2.5%% quantile of its gain over %d two-stage bootstrap "
+                 "resamples (the %d held-out scenes, then %dx%d px tiles within them) is above 0, (2) its gain is at "
+                 "least max(%.3g, %.3g x the model's excess %.4g) nats per pixel-frame, (3) it still gains without "
+                 "the held-out scene where it gains most, and (4) none of its parameters sits at a bound; the verdict "
+                 "is the best-ranked significant candidate",
+                 dr->n_boot, dr->n_val_scenes, dr->tile, dr->tile, dr->min_gain, dr->min_rel_gain, dr->base_excess);
         cJSON_AddStringToObject(r, "significance", sig);
+        cJSON_AddNumberToObject(r, "min_rel_gain", dr->min_rel_gain);
+        cJSON_AddNumberToObject(r, "val_scene_count", dr->n_val_scenes);
         cJSON_AddNumberToObject(r, "min_gain", dr->min_gain);
         cJSON *cands = cJSON_AddArrayToObject(r, "candidates");
         for (int i = 0; i < dr->n_candidates; i++) {
@@ -835,6 +868,7 @@ static cJSON *diagnosis_json(rsd_job_ctx *c, const rsd_model_version *v, const r
                 if (x->rc < 0) {
                         cJSON_AddStringToObject(e, "error", strerror(-x->rc));
                         cJSON_AddBoolToObject(e, "significant", false);
+                        cJSON_AddStringToObject(e, "reason", "its fit failed");
                         cJSON_AddItemToArray(cands, e);
                         continue;
                 }
@@ -842,6 +876,15 @@ static cJSON *diagnosis_json(rsd_job_ctx *c, const rsd_model_version *v, const r
                 num_or_null(e, "gain_se", x->gain_se);
                 num_or_null(e, "gain_lo", x->gain_lo95);
                 cJSON_AddBoolToObject(e, "significant", x->significant);
+                if (x->reason)
+                        cJSON_AddStringToObject(e, "reason", x->reason);
+                else
+                        cJSON_AddNullToObject(e, "reason");
+                num_or_null(e, "min_gain", x->min_gain);
+                num_or_null(e, "gain_without_best_scene", x->gain_without_best);
+                num_or_null(e, "gain_best_scene", x->gain_best_scene);
+                cJSON_AddNumberToObject(e, "scenes_gaining", x->scenes_gaining);
+                cJSON_AddBoolToObject(e, "at_bound", x->at_bound);
                 num_or_null(e, "nll", x->val.per_frame);
                 num_or_null(e, "fit_seconds", x->fit_seconds);
                 cJSON_AddBoolToObject(e, "fit_converged", x->fit_converged);

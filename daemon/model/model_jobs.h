@@ -27,7 +27,11 @@ void rsd_generator_close(rsd_generator *g);
 
 /* For other jobs on the worker (vae_train). Each fails the job with a sentence on error. */
 int rsd_model_job_scenes(rsd_job_ctx *c, int64_t **ret, int *ret_n);
-int rsd_model_job_split(rsd_job_ctx *c, const int64_t *ids, int n, bool *is_val);
+/* def_frac: the held-out share without "val_fraction"/"val_scenes" params (rsd_fit_split). */
+int rsd_model_job_split(rsd_job_ctx *c, const int64_t *ids, int n, double def_frac, bool *is_val);
+/* model.fit's default held-out share: half, so that the diagnosis has several scenes to
+ * resample (daemon/noise/diagnose.h). */
+#define RSD_MODEL_FIT_VAL_FRACTION 0.5
 int rsd_model_job_scene_load(rsd_job_ctx *c, int64_t id, rsd_noise_camera_kind kind, rsd_noise_scene *sc);
 /* Scores version v on scenes (progress in [base, base + span)), stores the comparison, and
  * returns its pooled scores (*ret_scores, caller frees). */

@@ -10,7 +10,7 @@ typedef struct pool_bin {
         double lo, hi;
         double pixels, frames, valid;
         double obs_drop, pred_drop, obs_var, pred_var, z_mean, z_sq, lsr, lsr_px;
-        double logloss, nll, score;
+        double logloss, nll, score, excess;
         double share, share_dropout, share_noise;
 } pool_bin;
 
@@ -25,7 +25,7 @@ typedef struct pool_table {
 struct rsd_scores_pool {
         int n_scenes;
         double pixels, frames, valid, crps_frames, total_loss;
-        double logloss, brier, brier_rel, score, nll, nll_joint, z_mean, z_sq, mlsr, obs_drop, pred_drop;
+        double logloss, brier, brier_rel, score, excess, ex_drop, ex_noise, ex_static, nll, nll_joint, z_mean, z_sq, mlsr, obs_drop, pred_drop;
         int n_calib;
         pool_bin *calib;
         int n_tables;
@@ -85,6 +85,10 @@ int rsd_scores_pool_add(rsd_scores_pool *p, const rsd_cmp_result *r) {
         p->brier += fin(s->brier) * F;
         p->brier_rel += fin(s->brier_reliability) * F;
         p->score += fin(s->score) * s->crps_frames;
+        p->excess += fin(s->excess) * F;
+        p->ex_drop += fin(s->excess_dropout) * F;
+        p->ex_noise += fin(s->excess_noise) * F;
+        p->ex_static += fin(s->excess_static) * F;
         p->nll += fin(s->nll) * V;
         p->nll_joint += fin(s->nll_joint) * F;
         p->z_mean += fin(s->z_mean) * V;
@@ -129,6 +133,7 @@ int rsd_scores_pool_add(rsd_scores_pool *p, const rsd_cmp_result *r) {
                         y->logloss += fin(x->logloss) * x->frames;
                         y->nll += fin(x->nll) * x->valid;
                         y->score += fin(x->score) * x->frames;
+                        y->excess += fin(x->excess) * x->frames;
                         y->share += fin(x->share) * T;
                         y->share_dropout += fin(x->share_dropout) * T;
                         y->share_noise += fin(x->share_noise) * T;
@@ -156,7 +161,11 @@ cJSON *rsd_scores_pool_scores_json(const rsd_scores_pool *p) {
                 if (p->calib[b].frames > 0)
                         ece += p->calib[b].frames / p->frames *
                                fabs(p->calib[b].obs_drop / p->calib[b].frames - p->calib[b].pred_drop / p->calib[b].frames);
-        num(o, "score", ratio(p->score, p->crps_frames));
+        num(o, "score", ratio(p->excess, p->frames));
+        num(o, "score_dropout", ratio(p->ex_drop, p->frames));
+        num(o, "score_noise", ratio(p->ex_noise, p->frames));
+        num(o, "score_static", ratio(p->ex_static, p->frames));
+        num(o, "crps_m", ratio(p->score, p->crps_frames));
         num(o, "logloss", ratio(p->logloss, p->frames));
         num(o, "brier", ratio(p->brier, p->frames));
         num(o, "brier_reliability", ratio(p->brier_rel, p->frames));
@@ -176,7 +185,11 @@ cJSON *rsd_scores_pool_scores_json(const rsd_scores_pool *p) {
 
 cJSON *rsd_cmp_scores_json(const rsd_cmp_scores *s) {
         cJSON *o = cJSON_CreateObject();
-        num(o, "score", s->score);
+        num(o, "score", s->excess);
+        num(o, "score_dropout", s->excess_dropout);
+        num(o, "score_noise", s->excess_noise);
+        num(o, "score_static", s->excess_static);
+        num(o, "crps_m", s->score);
         num(o, "logloss", s->logloss);
         num(o, "logloss_const", s->logloss_const);
         num(o, "brier", s->brier);
@@ -190,8 +203,8 @@ cJSON *rsd_cmp_scores_json(const rsd_cmp_scores *s) {
         num(o, "median_abs_log_sigma_ratio", s->median_abs_log_sigma_ratio);
         num(o, "obs_dropout", s->obs_dropout);
         num(o, "pred_dropout", s->pred_dropout);
-        num(o, "score_dropout_frames", s->score_dropout_frames);
-        num(o, "score_valid_frames", s->score_valid_frames);
+        num(o, "crps_dropout_frames_m", s->score_dropout_frames);
+        num(o, "crps_valid_frames_m", s->score_valid_frames);
         num(o, "frames", s->frames);
         num(o, "pixels", (double)s->pixels);
         return o;
@@ -241,6 +254,7 @@ cJSON *rsd_scores_pool_tables_json(const rsd_scores_pool *p) {
                         num(e, "logloss", ratio(y->logloss, y->frames));
                         num(e, "nll", ratio(y->nll, y->valid));
                         num(e, "score", ratio(y->score, y->frames));
+                        num(e, "excess", ratio(y->excess, y->frames));
                         num(e, "share", ratio(y->share, p->total_loss));
                         num(e, "share_dropout", ratio(y->share_dropout, p->total_loss));
                         num(e, "share_noise", ratio(y->share_noise, p->total_loss));

@@ -1,6 +1,8 @@
 /* Held-out scores of a depth-noise generator against measured frames. See compare.h. */
 #include "daemon/noise/compare.h"
 
+#include "daemon/noise/excess.h"
+
 #include <errno.h>
 #include <math.h>
 #include <stdlib.h>
@@ -98,12 +100,14 @@ int rsd_cmp_pred_init(rsd_cmp_pred *pr, int width, int height) {
         t.p = malloc(n * sizeof(float));
         t.mean_m = malloc(n * sizeof(float));
         t.sigma_m = malloc(n * sizeof(float));
-        if (!t.p || !t.mean_m || !t.sigma_m) {
+        t.q = malloc(n * sizeof(float));
+        t.v_in = malloc(n * sizeof(float));
+        if (!t.p || !t.mean_m || !t.sigma_m || !t.q || !t.v_in) {
                 rsd_cmp_pred_done(&t);
                 return -ENOMEM;
         }
         for (size_t i = 0; i < n; i++)
-                t.p[i] = t.mean_m[i] = t.sigma_m[i] = NAN;
+                t.p[i] = t.mean_m[i] = t.sigma_m[i] = t.q[i] = t.v_in[i] = NAN;
         *pr = t;
         return 0;
 }
@@ -114,7 +118,56 @@ void rsd_cmp_pred_done(rsd_cmp_pred *pr) {
         free(pr->p);
         free(pr->mean_m);
         free(pr->sigma_m);
+        free(pr->q);
+        free(pr->v_in);
         *pr = (rsd_cmp_pred){ 0 };
+}
+
+int rsd_cmp_pred_set_band(rsd_cmp_pred *pr, size_t i, double q, double v_in) {
+        if (!pr || !pr->q || i >= (size_t)pr->width * pr->height || !(q >= 0 && q <= 1) || !(v_in >= 0))
+                return -EINVAL;
+        pr->q[i] = (float)q;
+        pr->v_in[i] = (float)v_in;
+        return 0;
+}
+
+int rsd_cmp_pred_band_from_samples(const rsd_cmp_samples *s, const float *ref_m, double fB, double band_px,
+                                   double quant_m, rsd_cmp_pred *pr) {
+        if (!s || !s->v || s->m < 1 || !ref_m || !pr || !pr->q || pr->width != s->width ||
+            pr->height != s->height || !(fB > 0) || !(band_px > 0) || !(quant_m >= 0))
+                return -EINVAL;
+        bool disp = s->finished && s->space == RSD_CMP_SPACE_DISPARITY;
+        size_t n = (size_t)s->width * s->height;
+        for (size_t i = 0; i < n; i++) {
+                if (!(ref_m[i] > 0) || !isfinite(ref_m[i]))
+                        continue;
+                const float *x = s->v + i * s->cap;
+                double rd = fB / ref_m[i], nv = 0, no = 0, ni = 0, mean = 0, m2 = 0;
+                for (int j = 0; j < s->m; j++) {
+                        if (!(x[j] > 0))
+                                continue;
+                        double z = disp ? fB / x[j] : x[j];
+                        nv++;
+                        if (fabs(fB / z - rd) > band_px) {
+                                no++;
+                                continue;
+                        }
+                        ni++;
+                        double d = z - mean;
+                        mean += d / ni;
+                        m2 += d * (z - mean);
+                }
+                if (nv < 1)
+                        continue;
+                /* Krichevsky–Trofimov: a handful of samples never says "impossible" */
+                pr->q[i] = (float)((no + 0.5) / (nv + 1));
+                double var = ni >= 2 ? m2 / (ni - 1) - quant_m * quant_m / 12 : NAN;
+                if (isfinite(var))
+                        pr->v_in[i] = (float)(var > 0 ? var : 0);
+                else if (isfinite(pr->sigma_m[i]))
+                        pr->v_in[i] = pr->sigma_m[i] * pr->sigma_m[i];
+        }
+        return 0;
 }
 
 int rsd_cmp_pred_set_pixel(rsd_cmp_pred *pr, size_t i, const rsd_pixel_pred *pp) {
@@ -271,7 +324,18 @@ void rsd_cmp_acc_done(rsd_cmp_acc *a) {
         free(a->crps_n);
         free(a->crps_drop);
         free(a->crps_dn);
+        rsd_band_acc_done(&a->band);
         *a = (rsd_cmp_acc){ 0 };
+}
+
+int rsd_cmp_acc_set_reference(rsd_cmp_acc *a, const float *ref_m, double fB, double band_px) {
+        if (!a || !a->n || a->band.ref_disp)
+                return -EINVAL;
+        size_t n = (size_t)a->width * a->height;
+        for (size_t i = 0; i < n; i++)
+                if (a->n[i] > 0)
+                        return -EINVAL; /* before the first frame */
+        return rsd_band_acc_init(&a->band, n, ref_m, fB, band_px);
 }
 
 int rsd_cmp_acc_init(rsd_cmp_acc *a, const rsd_cmp_pred *pred, const rsd_cmp_samples *samples,
@@ -303,6 +367,10 @@ int rsd_cmp_acc_init(rsd_cmp_acc *a, const rsd_cmp_pred *pred, const rsd_cmp_sam
                 memcpy(t.pred.p, pred->p, n * sizeof(float));
                 memcpy(t.pred.mean_m, pred->mean_m, n * sizeof(float));
                 memcpy(t.pred.sigma_m, pred->sigma_m, n * sizeof(float));
+                if (pred->q && pred->v_in) {
+                        memcpy(t.pred.q, pred->q, n * sizeof(float));
+                        memcpy(t.pred.v_in, pred->v_in, n * sizeof(float));
+                }
         } else {
                 r = rsd_cmp_pred_from_samples(samples, 0, &t.pred);
                 if (r < 0)
@@ -351,6 +419,8 @@ static void acc_value(rsd_cmp_acc *a, size_t i, double x, double u) {
                 float mu = a->pred.mean_m[i];
                 if (isfinite(mu))
                         a->nll[i] += rsd_gauss_nll(x, mu, a->pred.sigma_m[i], u);
+                if (a->band.ref_disp)
+                        rsd_band_acc_add(&a->band, i, x);
         }
         const rsd_cmp_samples *s = a->samples;
         if (s) {
@@ -436,11 +506,13 @@ int rsd_cmp_acc_add_stats(rsd_cmp_acc *a, const rsd_stats_acc *st) {
 
 typedef struct pix {
         double n, k, p, ll, br, nv, m2, nvp, sig_e2, zs, zs2, nll, nllx, lsr, crps, crps_n, crps_drop, crps_dn;
+        double ex_drop, ex_noise, ex_static;    /* excess.h parts, nats */
 } pix;
 
 typedef struct bin_acc {
         int64_t pixels;
         double n, k, np, nv, m2, nv1, nvsig2, nvp, zs, zs2, lsr, lsr_n, ll, nll, nllx, crps, crps_n;
+        double ex_drop, ex_noise, ex_static;
 } bin_acc;
 
 static void bin_add(bin_acc *b, const pix *q) {
@@ -466,6 +538,9 @@ static void bin_add(bin_acc *b, const pix *q) {
                 b->lsr_n += 1;
         }
         b->ll += q->ll;
+        b->ex_drop += q->ex_drop;
+        b->ex_noise += q->ex_noise;
+        b->ex_static += q->ex_static;
         b->crps += q->crps;
         b->crps_n += q->crps_n;
 }
@@ -494,6 +569,7 @@ static void bin_out(const bin_acc *b, const bin_acc *tot, bool have_crps, rsd_cm
         o->logloss = ratio(b->ll, b->n);
         o->nll = ratio(b->nll, b->nvp);
         o->score = have_crps ? ratio(b->crps, b->crps_n) : NAN;
+        o->excess = ratio(b->ex_drop + b->ex_noise, b->n);
         o->share_dropout = tot->ll != 0 ? b->ll / tot->ll : 0;
         o->share_noise = tot->nllx != 0 ? b->nllx / tot->nllx : 0;
         if (have_crps)
@@ -577,6 +653,7 @@ int rsd_cmp_finish(const rsd_cmp_acc *a, const rsd_features *feat, rsd_cmp_resul
                 q->ll = -(k * (pc == P->p_clip ? lp : log(pc)) +
                           (nf - k) * (pc == 1 - P->p_clip ? lq : log1p(-pc)));
                 q->br = k * (1 - p) * (1 - p) + (nf - k) * p * p;
+                q->ex_drop = rsd_excess_dropout((int)nf, (int)k, p);
                 q->nv = a->nv[i];
                 q->m2 = a->m2[i];
                 double obs = k / nf;
@@ -597,6 +674,19 @@ int rsd_cmp_finish(const rsd_cmp_acc *a, const rsd_features *feat, rsd_cmp_resul
                         q->zs = q->nv * dm / sqrt(se2);
                         q->zs2 = (q->m2 + q->nv * dm * dm) / se2;
                         q->nll = a->nll[i];
+                        /* the fit's variance: no σ floor besides the rounding (excess.h) */
+                        double v = sg * sg + u * u / 12 + 1e-18;
+                        float qo = a->pred.q[i], vi = a->pred.v_in[i];
+                        const rsd_band_acc *b = &a->band;
+                        if (b->ref_disp && isfinite(qo) && isfinite(vi)) {
+                                /* the band split of the fit's likelihood (fit.h, excess.h) */
+                                q->ex_noise = rsd_excess_dropout((int)q->nv, (int)b->n_out[i], qo) +
+                                              rsd_excess_noise((int)b->n_in[i], b->m2_in[i],
+                                                               vi + u * u / 12 + 1e-18, u);
+                        } else {
+                                q->ex_noise = rsd_excess_noise((int)q->nv, q->m2, v, u);
+                        }
+                        q->ex_static = rsd_excess_static((int)q->nv, a->mean[i], mu, v);
                         if (q->nv >= 2) {
                                 /* Excess over the pixel's own Gaussian fit (MLE variance,
                                  * floored at the rounding variance). */
@@ -674,6 +764,10 @@ int rsd_cmp_finish(const rsd_cmp_acc *a, const rsd_features *feat, rsd_cmp_resul
         } else {
                 s->median_abs_log_sigma_ratio = NAN;
         }
+        s->excess_dropout = ratio(tot.ex_drop, tot.n);
+        s->excess_noise = ratio(tot.ex_noise, tot.n);
+        s->excess_static = ratio(tot.ex_static, tot.n);
+        s->excess = ratio(tot.ex_drop + tot.ex_noise, tot.n);
         s->crps_frames = tot.crps_n;
         double nd = crps_dn;
         s->score = have_crps ? ratio(tot.crps, tot.crps_n) : NAN;

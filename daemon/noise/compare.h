@@ -85,6 +85,10 @@ typedef struct rsd_cmp_pred {
         float *p;               /* dropout probability; NaN: pixel not predicted (skipped) */
         float *mean_m;          /* mean valid depth μ; NaN: no depth-noise prediction */
         float *sigma_m;         /* depth std σ of valid returns; NaN as mean_m */
+        /* The band split of fit.h (with rsd_cmp_acc_set_reference): the probability that a
+         * valid return falls outside the band, and the variance (m²) of those inside it. NaN:
+         * not predicted, the score uses σ for all valid returns. */
+        float *q, *v_in;
 } rsd_cmp_pred;
 
 /* All NaN. -EINVAL, -ENOMEM. */
@@ -93,6 +97,8 @@ void rsd_cmp_pred_done(rsd_cmp_pred *pr);
 /* From the physical model's per-pixel prediction: p, mean_z, std_z (mixture included, i.e.
  * a moment-matched Gaussian). -EINVAL on a bad index. */
 int rsd_cmp_pred_set_pixel(rsd_cmp_pred *pr, size_t i, const rsd_pixel_pred *pp);
+/* The band split of pixel i (rsd_pixel_pred_band()). -EINVAL. */
+int rsd_cmp_pred_set_band(rsd_cmp_pred *pr, size_t i, double q, double v_in);
 
 /* ---- generator samples ---- */
 typedef struct rsd_cmp_samples {
@@ -121,6 +127,12 @@ int rsd_cmp_samples_finish(rsd_cmp_samples *s, const rsd_cmp_params *p);
  * σ² − quant_m²/12 when the samples were rounded to quant_m (0 for float samples); σ NaN with
  * fewer than 2 valid samples. Initialises ret (free with rsd_cmp_pred_done). */
 int rsd_cmp_pred_from_samples(const rsd_cmp_samples *s, double quant_m, rsd_cmp_pred *ret);
+/* The band split estimated from the samples, against ref_m (the GT, metres) with the band
+ * ±band_px in disparity fB/z: q = (outliers + ½)/(valid + 1) (so a few samples never predict
+ * "impossible"), v_in the inliers' variance (n − 1, Sheppard-corrected for quant_m; σ² when
+ * fewer than 2). Pixels without GT or valid samples are left NaN. -EINVAL. */
+int rsd_cmp_pred_band_from_samples(const rsd_cmp_samples *s, const float *ref_m, double fB, double band_px,
+                                   double quant_m, rsd_cmp_pred *pr);
 
 /* ---- accumulation over measured frames ---- */
 typedef struct rsd_cmp_acc {
@@ -136,6 +148,7 @@ typedef struct rsd_cmp_acc {
         double *nll;                    /* Σ NLL over valid samples */
         double *crps, *crps_n;          /* Σ CRPS over measured frames, frame count */
         double *crps_drop, *crps_dn;    /* part of crps from measured-dropout frames, count */
+        rsd_band_acc band;              /* rsd_cmp_acc_set_reference; ref_disp NULL: none */
 } rsd_cmp_acc;
 
 /* pred (copied) or samples must be given; pred NULL: estimated from the samples
@@ -146,6 +159,10 @@ typedef struct rsd_cmp_acc {
 int rsd_cmp_acc_init(rsd_cmp_acc *a, const rsd_cmp_pred *pred, const rsd_cmp_samples *samples,
                      const uint8_t *mask, const rsd_cmp_params *p);
 void rsd_cmp_acc_done(rsd_cmp_acc *a);
+/* Splits the measured valid samples from now on by the band (as stats.h
+ * rsd_stats_acc_set_reference), so that the score's noise part is the fit's (excess.h) for
+ * pixels whose prediction has q and v_in. Before the first frame. -EINVAL, -ENOMEM. */
+int rsd_cmp_acc_set_reference(rsd_cmp_acc *a, const float *ref_m, double fB, double band_px);
 /* One measured frame: raw Z16 (0 = dropout) and its depth unit. */
 int rsd_cmp_acc_add_z16(rsd_cmp_acc *a, const uint16_t *z16, double depth_scale);
 /* One measured frame in metres (<= 0 or NaN = dropout); quant_m its rounding step or 0. */
@@ -169,6 +186,9 @@ typedef struct rsd_cmp_scores {
         double z_mean, z_std;
         double median_abs_log_sigma_ratio;
         int64_t sigma_pixels;           /* pixels with >= min_valid valid samples */
+        /* The held-out score: the excess of excess.h, nats per pixel-frame, and its parts;
+         * excess = excess_dropout + excess_noise. excess_static is reported apart. */
+        double excess, excess_dropout, excess_noise, excess_static;
         double score;                   /* mean CRPS per pixel-frame (NaN: no samples) */
         double score_dropout_frames;    /* mean CRPS over measured-dropout frames */
         double score_valid_frames;      /* ... and over valid frames */
@@ -192,6 +212,7 @@ typedef struct rsd_cmp_bin {
         double z_mean, z_std;
         double log_sigma_ratio;         /* mean ln(σ̂/σ_e) over pixels with >= min_valid */
         double logloss, nll, score;     /* means: per frame, per valid sample, per CRPS frame */
+        double excess;                  /* the score's excess (excess.h) per pixel-frame */
         /* The bin's share of the totals; each sums to 1 over a table's bins (plus the
          * undefined share). share: of Σ CRPS when samples were given, else of
          * (Σ log-loss + Σ NLL excess), both in nats. share_noise uses the NLL excess over each pixel's own Gaussian fit

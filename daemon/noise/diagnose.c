@@ -8,11 +8,13 @@
 #include <string.h>
 
 #include "common/util.h"
+#include "daemon/noise/excess.h"
 
 #define P_CLAMP 1e-6    /* as the likelihood in fit.c */
 
 void rsd_diag_options_init(rsd_diag_options *o) {
-        *o = (rsd_diag_options){ .min_gain = 1e-3, .tile = 32, .n_boot = 200, .seed = 0 };
+        *o = (rsd_diag_options){ .min_gain = 2e-4, .min_rel_gain = 0.1, .tile = 32, .n_boot = 200,
+                                 .seed = 0 };
         rsd_fit_options_init(&o->fit);
 }
 
@@ -154,75 +156,15 @@ static double clamp_p(double p) {
         return !(p >= P_CLAMP) ? P_CLAMP : p > 1 - P_CLAMP ? 1 - P_CLAMP : p;
 }
 
-static double digamma(double x) {
-        double r = 0;
-        while (x < 6) {
-                r -= 1 / x;
-                x += 1;
-        }
-        double f = 1 / (x * x);
-        return r + log(x) - 0.5 / x -
-               f * (1.0 / 12 - f * (1.0 / 120 - f * (1.0 / 252 - f * (1.0 / 240 - f / 132))));
-}
-
-/* Saturated Bernoulli NLL of k dropouts in n, tabulated per n (one n per scene, usually). */
-typedef struct sat_tab {
-        int n;
-        double *s;
-} sat_tab;
-
-static const double *sat_for(sat_tab *t, int n) {
-        if (t->s && t->n == n)
-                return t->s;
-        double *s = realloc(t->s, (size_t)(n + 1) * sizeof(double));
-        if (!s)
-                return NULL;
-        for (int k = 0; k <= n; k++) {
-                double a = k > 0 ? k * log((double)k / n) : 0;
-                double b = k < n ? (n - k) * log((double)(n - k) / n) : 0;
-                s[k] = -(a + b);
-        }
-        t->s = s;
-        t->n = n;
-        return s;
-}
-
-/* E[NLL(p) − NLL(k/n)] for k ~ Binomial(n, p): summed outwards from the mode until the terms
- * vanish, renormalised over what was summed. */
-static double bern_expect(const double *s, int n, double p) {
-        double em = -n * (p * log(p) + (1 - p) * log1p(-p));
-        int m = (int)floor((n + 1) * p);
-        if (m > n)
-                m = n;
-        double lp = lgamma(n + 1.0) - lgamma(m + 1.0) - lgamma(n - m + 1.0) + m * log(p) +
-                    (n - m) * log1p(-p);
-        double pm = exp(lp), r = p / (1 - p);
-        double sum = pm * s[m], w = pm, q = pm;
-        for (int k = m; k < n; k++) {
-                q *= (double)(n - k) / (k + 1) * r;
-                if (q < 1e-16 * pm)
-                        break;
-                sum += q * s[k + 1];
-                w += q;
-        }
-        q = pm;
-        for (int k = m; k > 0; k--) {
-                q *= (double)k / (n - k + 1) / r;
-                if (q < 1e-16 * pm)
-                        break;
-                sum += q * s[k - 1];
-                w += q;
-        }
-        return em - sum / w;
-}
-
 /* One pixel under one model: the likelihood's terms and what the bins need. */
 typedef struct px_eval {
         double nll;             /* joint, nats */
         double drop, depth;     /* its Bernoulli and Gaussian terms */
         double p;               /* predicted dropout */
         double mu;              /* predicted mean residual mean_z − z */
-        double s2;              /* σ_e² = std_z² + u²/12, NAN without a Gaussian term */
+        double s2;              /* σ_e² = std_z² + u²/12, NAN without a Gaussian term (the
+                                 * moment-matched spread the bins show) */
+        rsd_fit_terms t;        /* what the likelihood scores (fit.h) */
 } px_eval;
 
 static int eval_px(const rsd_noise_model *m, const rsd_fit_scene *sc, const rsd_fit_pixel *x,
@@ -231,37 +173,25 @@ static int eval_px(const rsd_noise_model *m, const rsd_fit_scene *sc, const rsd_
         int r = rsd_noise_model_predict(m, &sc->cam, &x->f, -1, &pr);
         if (r < 0)
                 return r;
-        double dr, de;
-        rsd_fit_pixel_nll(&pr, x, sc->cam.depth_scale, &dr, &de);
+        rsd_fit_terms t;
+        rsd_fit_pixel_terms(&pr, x, sc, &t);
         double qv = sc->cam.depth_scale * sc->cam.depth_scale / 12.0;
         bool ok = x->n - x->k > 0 && isfinite(pr.mean_z) && isfinite(pr.std_z);
-        *ret = (px_eval){ .nll = dr + de, .drop = dr, .depth = de, .p = pr.p,
+        *ret = (px_eval){ .nll = t.dropout + t.depth, .drop = t.dropout, .depth = t.depth, .p = pr.p,
                           .mu = ok ? pr.mean_z - x->f.z : NAN,
-                          .s2 = ok ? pr.std_z * pr.std_z + qv + 1e-18 : NAN };
+                          .s2 = ok ? pr.std_z * pr.std_z + qv + 1e-18 : NAN, .t = t };
         return 0;
 }
 
-/* The excess of diagnose.h for a pixel scored as e. */
-static int pixel_excess(sat_tab *t, const rsd_fit_scene *sc, const rsd_fit_pixel *x,
-                        const px_eval *e, double *ret) {
-        const double *s = sat_for(t, x->n);
-        if (!s)
-                return -ENOMEM;
-        int nv = x->n - x->k;
-        double out = e->drop - s[x->k] - bern_expect(s, x->n, clamp_p(e->p));
-        /* a prediction without a valid component has no Gaussian term to compare */
-        /* the temporal term (fit.h): k = n_v − 1 deviations; saturated variance M2/k, and
-         * under the model M2/v ~ χ²_k, so E[excess] = ½k(ln(k/2) − ψ(k/2)) */
-        if (nv >= 2 && isfinite(e->s2)) {
-                double qv = sc->cam.depth_scale * sc->cam.depth_scale / 12.0;
-                double k = nv - 1;
-                double vs = fmax(x->m2 / k, qv);
-                double sat = 0.5 * k * log(2 * M_PI * vs) + x->m2 / (2 * vs);
-                double expect = 0.5 * k * (log(k / 2.0) - digamma(k / 2.0));
-                out += e->depth - sat - expect;
-        }
-        *ret = out;
-        return 0;
+/* The excess of excess.h for a pixel scored as e. */
+static double pixel_excess(const rsd_fit_scene *sc, const rsd_fit_pixel *x, const px_eval *e) {
+        const rsd_fit_terms *t = &e->t;
+        double out = rsd_excess_dropout(x->n, x->k, e->p);
+        if (isfinite(t->q))
+                out += rsd_excess_dropout(t->n_in + t->n_out, t->n_out, t->q);
+        if (t->n_in >= 2 && isfinite(t->v))
+                out += rsd_excess_noise(t->n_in, t->m2, t->v, sc->cam.depth_scale);
+        return out;
 }
 
 /* ---- per-bin sums ---- */
@@ -319,17 +249,22 @@ typedef struct work {
         int n_blocks;
         double *blk_frames;     /* per block */
         double *blk_diff;       /* per block, the current candidate */
+        int n_vscenes;          /* validation scenes with pixels */
+        int *vs_blk0, *vs_nblk; /* per validation scene: its blocks [blk0, blk0 + nblk) */
+        double *vs_frames;      /* per validation scene: Σ n */
+        double base_excess;     /* the base model's, per pixel-frame */
         double *boot;           /* n_boot */
         bool have_ir;
-        sat_tab sat;
 } work;
 
 static void work_done(work *w) {
         free(w->px);
         free(w->blk_frames);
         free(w->blk_diff);
+        free(w->vs_blk0);
+        free(w->vs_nblk);
+        free(w->vs_frames);
         free(w->boot);
-        free(w->sat.s);
 }
 
 /* The validation pixels with the base model's evaluation and excess, and their blocks. */
@@ -372,6 +307,7 @@ static int collect_val(const rsd_noise_model *base, const rsd_fit_data *d, const
                                 H = sc->px[i].f.v + 1;
                 }
                 int bw = (W + tile - 1) / tile, bh = (H + tile - 1) / tile;
+                int blk0 = w->n_blocks;
                 for (size_t i = 0; i < sc->n_px; i++) {
                         const rsd_fit_pixel *x = &sc->px[i];
                         if (x->n <= 0)
@@ -379,8 +315,7 @@ static int collect_val(const rsd_noise_model *base, const rsd_fit_data *d, const
                         vpx *v = &w->px[w->n_px];
                         if (eval_px(base, sc, x, &v->base) < 0)
                                 continue; /* as rsd_fit_nll_eval() */
-                        if ((rc = pixel_excess(&w->sat, sc, x, &v->base, &v->excess)) < 0)
-                                break;
+                        v->excess = pixel_excess(sc, x, &v->base);
                         int bu = x->f.u < 0 ? 0 : x->f.u / tile, bv = x->f.v < 0 ? 0 : x->f.v / tile;
                         size_t id = id_base + (size_t)(bv < bh ? bv : bh - 1) * (size_t)bw +
                                     (size_t)(bu < bw ? bu : bw - 1);
@@ -394,6 +329,21 @@ static int collect_val(const rsd_noise_model *base, const rsd_fit_data *d, const
                         w->n_px++;
                 }
                 id_base += (size_t)bw * (size_t)bh;
+                if (w->n_blocks > blk0) {
+                        int *a = realloc(w->vs_blk0, (size_t)(w->n_vscenes + 1) * sizeof(int));
+                        if (a)
+                                w->vs_blk0 = a;
+                        int *b = realloc(w->vs_nblk, (size_t)(w->n_vscenes + 1) * sizeof(int));
+                        if (b)
+                                w->vs_nblk = b;
+                        if (!a || !b) {
+                                rc = -ENOMEM;
+                                break;
+                        }
+                        w->vs_blk0[w->n_vscenes] = blk0;
+                        w->vs_nblk[w->n_vscenes] = w->n_blocks - blk0;
+                        w->n_vscenes++;
+                }
         }
         free(id_map);
         if (rc < 0)
@@ -401,10 +351,14 @@ static int collect_val(const rsd_noise_model *base, const rsd_fit_data *d, const
         w->have_ir = n_ir * 2 > w->n_px;
         w->blk_frames = calloc((size_t)(w->n_blocks ? w->n_blocks : 1), sizeof(double));
         w->blk_diff = calloc((size_t)(w->n_blocks ? w->n_blocks : 1), sizeof(double));
-        if (!w->blk_frames || !w->blk_diff)
+        w->vs_frames = calloc((size_t)(w->n_vscenes ? w->n_vscenes : 1), sizeof(double));
+        if (!w->blk_frames || !w->blk_diff || !w->vs_frames)
                 return -ENOMEM;
         for (size_t i = 0; i < w->n_px; i++)
                 w->blk_frames[w->px[i].block] += w->px[i].x->n;
+        for (int q = 0; q < w->n_vscenes; q++)
+                for (int j = 0; j < w->vs_nblk[q]; j++)
+                        w->vs_frames[q] += w->blk_frames[w->vs_blk0[q] + j];
         return 0;
 }
 
@@ -413,19 +367,28 @@ static int cmp_double(const void *a, const void *b) {
         return x < y ? -1 : x > y;
 }
 
-/* Bootstrap over blocks of the current candidate's blk_diff: se and the 2.5% quantile. */
+static int draw(rsd_rng *rng, int n) {
+        int j = (int)(rsd_rng_uniform(rng) * n);
+        return j >= n ? n - 1 : j;
+}
+
+/* Two-stage bootstrap of the current candidate's blk_diff (diagnose.h): whole validation
+ * scenes with replacement, then each drawn scene's tiles with replacement. se and the 2.5%
+ * quantile of the resampled gains. */
 static void bootstrap(work *w, int n_boot, uint64_t seed, double *se, double *lo95) {
         rsd_rng rng;
         rsd_rng_seed(&rng, rsd_hash64(seed ^ 0x64696167626f6f74ULL)); /* "diagboot" */
         double s1 = 0, s2 = 0;
         for (int b = 0; b < n_boot; b++) {
                 double D = 0, N = 0;
-                for (int q = 0; q < w->n_blocks; q++) {
-                        int j = (int)(rsd_rng_uniform(&rng) * w->n_blocks);
-                        if (j >= w->n_blocks)
-                                j = w->n_blocks - 1;
-                        D += w->blk_diff[j];
-                        N += w->blk_frames[j];
+                for (int q = 0; q < w->n_vscenes; q++) {
+                        int sc = draw(&rng, w->n_vscenes);
+                        int b0 = w->vs_blk0[sc], nb = w->vs_nblk[sc];
+                        for (int t = 0; t < nb; t++) {
+                                int j = b0 + draw(&rng, nb);
+                                D += w->blk_diff[j];
+                                N += w->blk_frames[j];
+                        }
                 }
                 w->boot[b] = N > 0 ? D / N : 0;
                 s1 += w->boot[b];
@@ -437,6 +400,30 @@ static void bootstrap(work *w, int n_boot, uint64_t seed, double *se, double *lo
         double h = 0.025 * (n_boot - 1);
         int i = (int)floor(h);
         *lo95 = i + 1 < n_boot ? w->boot[i] + (h - i) * (w->boot[i + 1] - w->boot[i]) : w->boot[i];
+}
+
+/* Per validation scene: the candidate's gain there; the gain without the scene that gains the
+ * most; how many scenes gain. */
+static void scene_gains(const work *w, rsd_diag_candidate *c) {
+        double D = 0, N = 0, best = -INFINITY, best_d = 0, best_n = 0;
+        c->scenes_gaining = 0;
+        c->n_val_scenes = w->n_vscenes;
+        for (int q = 0; q < w->n_vscenes; q++) {
+                double d = 0;
+                for (int j = 0; j < w->vs_nblk[q]; j++)
+                        d += w->blk_diff[w->vs_blk0[q] + j];
+                double g = w->vs_frames[q] > 0 ? d / w->vs_frames[q] : 0;
+                c->scenes_gaining += g > 0;
+                if (g > best) {
+                        best = g;
+                        best_d = d;
+                        best_n = w->vs_frames[q];
+                }
+                D += d;
+                N += w->vs_frames[q];
+        }
+        c->gain_best_scene = isfinite(best) ? best : NAN;
+        c->gain_without_best = N - best_n > 0 ? (D - best_d) / (N - best_n) : NAN;
 }
 
 /* A model = base's effects + cand, base parameters copied by name, cand at its defaults. */
@@ -477,6 +464,25 @@ static void candidate_free(rsd_diag_candidate *c) {
         free(c->params);
         c->params = NULL;
         curve_free(&c->curve);
+}
+
+/* The significance rule of diagnose.h; sets c->significant, c->min_gain and c->reason. */
+static void judge(const rsd_diag_options *o, const work *w, rsd_diag_candidate *c) {
+        double need = fmax(o->min_gain, o->min_rel_gain * fmax(w->base_excess, 0));
+        c->min_gain = need;
+        c->significant = false;
+        if (!(c->gain_lo95 > 0))
+                c->reason = "its 95% interval over resampled held-out scenes and tiles includes no gain";
+        else if (!(c->gain >= need))
+                c->reason = "its gain is below the practical threshold (a share of what the model leaves unexplained)";
+        else if (w->n_vscenes >= 2 && !(c->gain_without_best > 0))
+                c->reason = "its gain comes from one held-out scene";
+        else if (c->at_bound)
+                c->reason = "one of its parameters sits at a bound of its range";
+        else {
+                c->significant = true;
+                c->reason = NULL;
+        }
 }
 
 /* Fits candidate c and scores it on the validation pixels. *model_out keeps the fitted model. */
@@ -559,7 +565,18 @@ static int run_candidate(const rsd_noise_model *base, const rsd_fit_data *d, con
         c->val = val;
         c->gain = diff_total / w->frames;
         bootstrap(w, o->n_boot, o->seed, &c->gain_se, &c->gain_lo95);
-        c->significant = c->gain_lo95 > 0 && c->gain > o->min_gain;
+        scene_gains(w, c);
+        /* pressed against a bound: a free parameter of its own at a bound other than 0 (a
+         * zero bound switches a part of the effect off, which is a fitted value like any)
+         * that the data determine (its interval spans less than half the range: a direction
+         * the likelihood hardly sees, such as one of two widths that only act together, sits
+         * wherever the optimizer left it) */
+        for (int j = rsd_noise_model_n_params(base); j < c->n_params; j++) {
+                const rsd_fit_param *q = &c->params[j];
+                if (!q->fixed && q->at_bound && q->value != 0 && q->ci_hi - q->ci_lo < 0.5 * (q->hi - q->lo))
+                        c->at_bound = true;
+        }
+        judge(o, w, c);
 
         rsd_diag_curve *cv = &c->curve;
         *cv = (rsd_diag_curve){ .feature = fid, .name = fi->name, .unit = fi->unit,
@@ -709,9 +726,11 @@ static int build_structure(const rsd_noise_model *m, bool is_base, work *w, rsd_
                 if (is_base) {
                         ev[i] = v->base;
                         ex[i] = v->excess;
-                } else if ((r = eval_px(m, v->sc, v->x, &ev[i])) < 0 ||
-                           (r = pixel_excess(&w->sat, v->sc, v->x, &ev[i], &ex[i])) < 0)
-                        goto out;
+                } else {
+                        if ((r = eval_px(m, v->sc, v->x, &ev[i])) < 0)
+                                goto out;
+                        ex[i] = pixel_excess(v->sc, v->x, &ev[i]);
+                }
                 X += ex[i];
         }
         res->structure_excess = X / N;
@@ -909,6 +928,9 @@ int rsd_diagnose(const rsd_noise_model *base, const rsd_fit_data *d, const rsd_d
         res.base_val.total = res.base_val.dropout + res.base_val.depth;
         res.base_val.per_frame = res.base_val.total / res.base_val.n_pixel_frames;
         res.base_excess = X / w.frames;
+        w.base_excess = res.base_excess;
+        res.n_val_scenes = w.n_vscenes;
+        res.min_rel_gain = o->min_rel_gain;
 
         for (int i = 0; i < n_cand; i++) {
                 rsd_diag_candidate *c = &res.candidates[i];
@@ -921,7 +943,8 @@ int rsd_diagnose(const rsd_noise_model *base, const rsd_fit_data *d, const rsd_d
                 if (c->rc < 0) {
                         /* keep only the id and the reason */
                         rsd_diag_candidate keep = { .effect = c->effect, .rc = c->rc,
-                                                    .fit_seconds = c->fit_seconds };
+                                                    .fit_seconds = c->fit_seconds,
+                                                    .reason = "its fit failed" };
                         candidate_free(c);
                         *c = keep;
                         c->gain = c->gain_se = c->gain_lo95 = NAN;
@@ -929,16 +952,19 @@ int rsd_diagnose(const rsd_noise_model *base, const rsd_fit_data *d, const rsd_d
         }
         /* rank; models[] follows the candidates through their index in cands */
         for (int i = 0; i < n_cand; i++)
-                res.candidates[i].rank = i; /* temporarily: the original index */
+                res.candidates[i].orig = i;
         qsort(res.candidates, (size_t)n_cand, sizeof(rsd_diag_candidate), cand_cmp);
-        int top = n_cand > 0 ? res.candidates[0].rank : -1;
         for (int i = 0; i < n_cand; i++)
                 res.candidates[i].rank = i + 1;
-        if (n_cand > 0 && res.candidates[0].rc == 0 && res.candidates[0].significant) {
-                res.verdict = 0;
-                res.verdict_effect = res.candidates[0].effect;
-                res.verdict_model = models[top];
-                models[top] = NULL;
+        for (int i = 0; i < n_cand; i++) {
+                rsd_diag_candidate *c = &res.candidates[i];
+                if (c->rc == 0 && c->significant) {
+                        res.verdict = i;
+                        res.verdict_effect = c->effect;
+                        res.verdict_model = models[c->orig];
+                        models[c->orig] = NULL;
+                        break;
+                }
         }
         res.structure_model = res.verdict_model ? res.verdict_effect : "base";
         if ((r = build_structure(res.verdict_model ? res.verdict_model : base, !res.verdict_model,

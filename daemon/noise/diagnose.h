@@ -14,32 +14,44 @@
  * gain = [NLL(base) − NLL(candidate)] / Σn over the validation pixels: nats per pixel-frame,
  * > 0 when the candidate predicts held-out data better.
  *
- * SIGNIFICANCE. The per-pixel NLL differences are summed in blocks of one scene × a tile×tile
- * px square (from the pixels' u, v); the blocks are resampled with replacement n_boot times
- * (seeded xoshiro, the same draws for every candidate) and the gain recomputed as
- * Σ block differences / Σ block frames. gain_se is the standard deviation of those gains,
- * gain_lo95 their 2.5% quantile (linear interpolation): the lower end of a two-sided 95%
- * percentile interval, which accounts for spatial and scene-to-scene variability as far as the
- * validation scenes show it (with one or two validation scenes it is optimistic about
- * scene-to-scene variability). A candidate is significant when gain_lo95 > 0 AND
- * gain > min_gain: the floor keeps a free parameter that shaves 1e-5 nats from being a
- * verdict. Candidates are ranked by gain, descending (failed fits last); the verdict is the
- * first one if it is significant, else none.
+ * SIGNIFICANCE. Model misspecification is the normal case: no candidate is exactly right and
+ * the base model is slightly wrong everywhere, so a candidate with free parameters nearly always
+ * gains a little on held-out data by soaking up some unrelated misfit. The rule asks whether
+ * the gain is real, large enough to matter, broad, and made by a physically sensible fit:
+ *   1. real: the per-pixel NLL differences are summed in blocks of one scene × a tile×tile px
+ *      square; a TWO-STAGE bootstrap draws the validation scenes with replacement, then each
+ *      drawn scene's tiles with replacement (n_boot times, seeded, the same draws for every
+ *      candidate), and recomputes the gain as Σ block differences / Σ block frames. The
+ *      variation that matters under misspecification lives between scenes (a misfit that one
+ *      room has and another lacks), which a tile bootstrap within scenes does not see. gain_se
+ *      is the standard deviation of those gains, gain_lo95 their 2.5% quantile: it must be > 0;
+ *   2. large enough: gain >= max(min_gain, min_rel_gain × the base model's excess per
+ *      pixel-frame) — a share of what the model still leaves unexplained (EXCESS below), not a
+ *      fixed number of nats: a candidate that explains 3% of what is left is tuning, not a
+ *      missing effect; the small absolute floor keeps a near-perfect model from chasing noise;
+ *   3. broad: with two or more validation scenes, the gain over the validation scenes WITHOUT
+ *      the one where it gains most (gain_without_best) must be > 0: an effect whose gain comes
+ *      from one scene is a property of that scene;
+ *   4. sensible: none of the candidate's own free parameters may sit at a bound of its range
+ *      other than 0 when the data determine it (its 95% interval spans less than half the
+ *      range) (at_bound). The library's ranges are the physically plausible ones, so a fit
+ *      pressed against such a bound is stretching the effect's shape to describe something
+ *      else; a bound at 0 switches a part of an effect off (no extra width, no in-between
+ *      values), which is a fitted value like any other; and a parameter the likelihood hardly
+ *      sees (one of two widths that only act together) sits wherever the optimizer left it.
+ * The held-out split itself should hold several scenes (model fit's default split holds half,
+ * at least 2 when there are 3 or more). Candidates are ranked by gain, descending (failed fits
+ * last); the verdict is the best-ranked candidate that passes all four (each failing one says
+ * which test it failed in reason), else none. The gain is in the units of the score that
+ * `model fit` and `model compare` report (excess.h): adding the verdict and refitting on the
+ * same training scenes lowers that score on the same held-out scenes by the verdict's gain, up
+ * to the pixel subsample the diagnosis fits on.
  *
- * EXCESS. The per-pixel yardstick for "what is left to explain" is the excess of a model's NLL
- * over the pixel's saturated model, minus what that excess would be on average if the model
- * were true (the saturated model always wins by about ½ nat per parameter it fits, so the raw
- * excess of a perfect model is about 1.5 nats per pixel and depends on its dropout rate):
- *   saturated dropout: p̂ = k/n;
- *   saturated depth (n_v >= 2): the variance max(M2/(n_v − 1), u²/12) for the temporal term
- *     of fit.h (the floor is the Z16 rounding variance the likelihood adds to every
- *     prediction, so the saturated model never loses to a prediction);
- *   expected dropout excess: exact under Binomial(n, p) (p clamped as in the likelihood);
- *   expected depth excess: with k = n_v − 1 and M2/v ~ χ²_k under the model,
- *     ½k(ln(k/2) − ψ(k/2)) (≈ ½; exact for continuous Gaussian data, approximate where
- *     σ ≲ u because of Z16 rounding); pixels with n_v < 2 have no depth term.
- * excess = NLL(model) − NLL(saturated) − expected. Summed over a set of pixels it is ≈ 0 for a
- * model that describes them, and positive where the model is wrong; single pixels are noisy.
+ * EXCESS. The per-pixel yardstick for "what is left to explain" is excess.h's: the model's NLL
+ * over the pixel's saturated model, minus what the saturated model gains by chance (evaluated
+ * at the smoothed observed rate, so it does not depend on the model and differences of excess
+ * are differences of NLL). Summed over a set of pixels it is ≈ 0 for a model that describes
+ * them, and positive where the model is wrong; single pixels are noisy.
  *
  * EVIDENCE per candidate: a partial-dependence curve over its primary feature (see
  * rsd_diag_primary_feature()) on the validation pixels, binned by rsd_feature_info() (equal
@@ -88,7 +100,8 @@ typedef struct rsd_diag_options {
                                          * an empty list (n_candidates 0) fits nothing and only
                                          * reports the base model's structure. */
         int n_candidates;
-        double min_gain;                /* nats per pixel-frame; 1e-3 */
+        double min_gain;                /* absolute floor, nats per pixel-frame; 2e-4 */
+        double min_rel_gain;            /* share of the base model's excess; 0.1 */
         int tile;                       /* px, block side for the bootstrap; 32 */
         int n_boot;                     /* bootstrap resamples; 200 (>= 2) */
         uint64_t seed;                  /* bootstrap seed; 0 */
@@ -139,7 +152,15 @@ typedef struct rsd_diag_candidate {
         double gain;                    /* nats per pixel-frame, held out */
         double gain_se;                 /* block bootstrap */
         double gain_lo95;               /* block bootstrap, 2.5% quantile */
-        bool significant;               /* gain_lo95 > 0 && gain > min_gain */
+        bool significant;               /* passes the four tests of SIGNIFICANCE */
+        const char *reason;             /* static sentence: the first test it fails; NULL
+                                         * when significant */
+        double min_gain;                /* the practical threshold it was held to */
+        int n_val_scenes, scenes_gaining;       /* validation scenes; those it gains in */
+        double gain_best_scene;         /* its gain in the scene where it gains most */
+        double gain_without_best;       /* over the other validation scenes (NAN with one) */
+        bool at_bound;                  /* test 4 failed: pressed against a bound */
+        int orig;                       /* internal: its index before ranking */
         rsd_fit_nll val;                /* held-out NLL of the fitted candidate model */
         rsd_fit_nll fit_start, fit_best;/* training NLL at the start and after the fit */
         int fit_sweeps, fit_evaluations;
@@ -186,7 +207,8 @@ typedef struct rsd_diag_structure {
 typedef struct rsd_diag_result {
         int n_candidates;
         rsd_diag_candidate *candidates; /* ranked: [0] has the largest gain */
-        int verdict;                    /* index into candidates (always 0) or -1: none */
+        int verdict;                    /* index into candidates (the best-ranked significant
+                                         * one) or -1: none */
         const char *verdict_effect;     /* its id, or NULL */
         rsd_noise_model *verdict_model; /* the verdict's fitted model, owned by the result
                                          * (NULL without a verdict) */
@@ -195,7 +217,8 @@ typedef struct rsd_diag_result {
         size_t val_pixels;
         double val_frames;
         int n_blocks;                   /* non-empty bootstrap blocks */
-        double min_gain;                /* the options used */
+        double min_gain, min_rel_gain;  /* the options used */
+        int n_val_scenes;               /* validation scenes with pixels */
         int tile, n_boot;
         const char *structure_model;    /* "base" or the verdict's effect id */
         double structure_excess;        /* that model's excess per validation pixel-frame */

@@ -73,6 +73,80 @@ static void comp_moments(double fB, double D0, double s2, double *m1, double *m2
         *m2 = z * z * (1 + 3 * r);
 }
 
+static double norm_cdf(double x) {
+        return 0.5 * erfc(-x / M_SQRT2);
+}
+
+static double norm_pdf(double x) {
+        return exp(-0.5 * x * x) / sqrt(2 * M_PI);
+}
+
+int rsd_pixel_pred_band(const rsd_pixel_pred *p, const rsd_effect_ctx *c, double band_px, double *ret_q,
+                        double *ret_v_in) {
+        if (!(band_px > 0) || !isfinite(p->mean_z))
+                return -EINVAL;
+        double lo = c->d - band_px, hi = c->d + band_px, fB = c->fB;
+        double D0 = c->d + p->bias_d, s = p->sigma_d;
+        double w_alt = p->w_alt, w_fly = p->w_fly, Da = p->d_alt + p->bias_d;
+        if (Da <= 0 || !(w_alt + w_fly > 0))
+                w_alt = w_fly = 0;
+        double w0 = 1 - w_alt - w_fly;
+        /* inlier components in depth: weight, mean, variance */
+        double W = 0, S1 = 0, S2 = 0;
+        /* main: the Gaussian in disparity truncated to the band (variance of a truncated
+         * normal), mapped to depth by dz/dd = z²/fB at its centre */
+        double zb = fB / D0, jz = zb * zb / fB, mass, var_d;
+        if (s > 0) {
+                double al = (lo - D0) / s, be = (hi - D0) / s;
+                mass = norm_cdf(be) - norm_cdf(al);
+                double pa = norm_pdf(al), pb = norm_pdf(be);
+                double r = mass > 1e-300 ? (pa - pb) / mass : 0;
+                var_d = mass > 1e-300 ? s * s * (1 + (al * pa - be * pb) / mass - r * r) : 0;
+                if (!(var_d > 0))
+                        var_d = 0;
+        } else {
+                mass = D0 >= lo && D0 <= hi;
+                var_d = 0;
+        }
+        double wm = w0 * mass, vm = var_d * jz * jz;
+        W += wm;
+        S1 += wm * zb;
+        S2 += wm * (vm + zb * zb);
+        if (w_alt > 0 && Da >= lo && Da <= hi) {
+                double za = fB / Da, ja = za * za / fB;
+                W += w_alt;
+                S1 += w_alt * za;
+                S2 += w_alt * (s * s * ja * ja + za * za);
+        }
+        if (w_fly > 0) {
+                /* uniform in disparity between D0 and Da; its part inside the band */
+                double a = D0 < Da ? D0 : Da, b = D0 < Da ? Da : D0;
+                double ia = a > lo ? a : lo, ib = b < hi ? b : hi;
+                if (b - a < 1e-12) {
+                        if (a >= lo && a <= hi) {
+                                W += w_fly;
+                                S1 += w_fly * fB / a;
+                                S2 += w_fly * (fB / a) * (fB / a);
+                        }
+                } else if (ib > ia) {
+                        double f = (ib - ia) / (b - a), dm = 0.5 * (ia + ib), zm = fB / dm, jm = zm * zm / fB;
+                        double vz = (ib - ia) * (ib - ia) / 12 * jm * jm;
+                        W += w_fly * f;
+                        S1 += w_fly * f * zm;
+                        S2 += w_fly * f * (vz + zm * zm);
+                }
+        }
+        double q = 1 - W;
+        *ret_q = q < 0 ? 0 : q > 1 ? 1 : q;
+        if (W > 1e-12) {
+                double m = S1 / W, v = S2 / W - m * m;
+                *ret_v_in = v > 0 ? v : 0;
+        } else {
+                *ret_v_in = p->sigma_z * p->sigma_z;
+        }
+        return 0;
+}
+
 void rsd_pixel_pred_finish(rsd_pixel_pred *p, const rsd_effect_ctx *c) {
         p->p = clamp01(1.0 - p->keep);
         double var = p->var_d + p->var_grid;
@@ -237,29 +311,46 @@ static void range_predict(const rsd_effect_ctx *c, const double *q, rsd_pixel_pr
         rsd_pred_add_dropout(io, logistic((c->z - q[0]) / q[1]));
 }
 
-/* edge_flying_pixels: on the far side of a nearer-surface edge the window mixes both
- * surfaces: the near depth with weight σ((s₀ − |s|)/w) (foreground fattening over ~s₀ px),
- * in-between values uniform in disparity with weight ε·(the same shape, peaking at the edge),
- * else the far depth. The per-frame edge jitter σ_L is folded into the logistic width
- * (w² + 3σ_L²/π², equal variance) — frame-coherent jitter is not sampled yet. */
+/* edge_flying_pixels: near a depth edge the window mixes both surfaces. With X the signed
+ * distance into the farther surface (X = |s| >= 1 on the far side, X = −|s| <= 0 on the nearer
+ * surface, whose border pixel is X = 0), a pixel reads the nearer surface with probability
+ * σ((s₀ − X)/w): far-side pixels read the near depth over ~s₀ px (foreground fattening), and
+ * nearer-surface pixels read the far depth with 1 − σ((s₀ − X)/w), which is negligible when the
+ * ground truth's edge is the true one (s₀ ≫ w) and symmetric flicker around the edge when the
+ * ground truth is a median of the flickering frames (its edge sits where the two are equally
+ * likely: s₀ ≈ ½). In-between values uniform in disparity with weight ε·2σ(−D/w), D = X on the
+ * far side and 1 − X on the near side (peaking at the edge). The per-frame edge jitter σ_L is
+ * folded into the logistic width (w² + 3σ_L²/π², equal variance) — frame-coherent jitter is not
+ * sampled yet. */
 static const rsd_effect_param edge_params[] = {
         PARAM("s0", "px", "fattening reach, 2 px (edge_flying_pixels [start])", 2.0, 0.0, 8.0),
         PARAM("w", "px", "logistic width, 1.5 px [start]", 1.5, 0.1, 5.0),
         PARAM("eps_fly", "1", "weight of in-between values at the edge, 0.05 [start]", 0.05, 0.0, 0.5),
-        PARAM("sigma_l", "px", "per-frame edge jitter, 0.9 px (Kinect 0.8-1.1, D435 ~1 [rep])",
-              0.9, 0.0, 3.0),
+        /* fixed (lo = hi): it only widens the logistic, exactly as w does, so the data cannot tell
+         * the two apart and a fit of both wanders along the ridge to a bound */
+        PARAM("sigma_l", "px", "per-frame edge jitter, 0.9 px (Kinect 0.8-1.1, D435 ~1 [rep]); fixed "
+              "until frame-coherent jitter is sampled: the fit adjusts w", 0.9, 0.9, 0.9),
 };
 static void edge_predict(const rsd_effect_ctx *c, const double *q, rsd_pixel_pred *io) {
         const rsd_pixel_features *f = c->f;
-        if (!isfinite(f->near_edge_offset) || !(f->near_edge_z > 0) || f->near_edge_z >= c->z)
+        if (!isfinite(f->near_edge_offset))
                 return;
-        double w = sqrt(q[1] * q[1] + 3 * q[3] * q[3] / (M_PI * M_PI));
-        double shape = logistic((q[0] - fabs(f->near_edge_offset)) / w);
-        double w_fly = q[2] * 2 * logistic(-fabs(f->near_edge_offset) / w); /* 1 at the edge */
-        double w_alt = shape * (1 - w_fly);
-        io->w_alt = w_alt;
+        double w = sqrt(q[1] * q[1] + 3 * q[3] * q[3] / (M_PI * M_PI)), s = fabs(f->near_edge_offset);
+        double z_alt, w_other, D;
+        if (f->near_edge_z > 0 && f->near_edge_z < c->z) {
+                w_other = logistic((q[0] - s) / w);
+                z_alt = f->near_edge_z;
+                D = s;
+        } else if (f->far_edge_z > c->z) {
+                w_other = 1 - logistic((q[0] + s) / w);
+                z_alt = f->far_edge_z;
+                D = 1 + s;
+        } else
+                return;
+        double w_fly = q[2] * 2 * logistic(-D / w); /* ε at D = 0 */
+        io->w_alt = w_other * (1 - w_fly);
         io->w_fly = w_fly;
-        io->d_alt = c->fB / f->near_edge_z;
+        io->d_alt = c->fB / z_alt;
 }
 
 /* specular_dropout: saturated highlights differ between the imagers, p = σ((h − h₅₀)/w). */
@@ -379,7 +470,7 @@ static const rsd_effect_desc effects[] = {
           "irradiance falls and the dots blur.", "gate [est], soft part [der]",
           range_params, N(range_params), RSD_EFFECT_READS_Z, RSD_CHANNEL_DROPOUT, false, range_predict },
         { "edge_flying_pixels", "Near a depth edge the matching window straddles both surfaces and "
-          "mixes them: foreground fattening and in-between values.", "effect [est], values [rep]/[start]",
+          "mixes them: foreground fattening, pixels that flip between the surfaces and in-between values.", "effect [est], values [rep]/[start]",
           edge_params, N(edge_params), RSD_EFFECT_READS_NEAR_EDGE | RSD_EFFECT_READS_Z, RSD_CHANNEL_MIXTURE, false,
           edge_predict },
         { "specular_dropout", "View-dependent highlights differ between the two imagers and "
@@ -476,7 +567,7 @@ int rsd_noise_camera_nominal(rsd_noise_camera_kind kind, int width, int height, 
 void rsd_pixel_features_init(rsd_pixel_features *f, double z, int u, int v) {
         *f = (rsd_pixel_features){
                 .z = z, .theta = 0, .theta_x = 0, .theta_y = 0,
-                .edge_dist = INFINITY, .near_edge_offset = INFINITY, .near_edge_z = NAN,
+                .edge_dist = INFINITY, .near_edge_offset = INFINITY, .near_edge_z = NAN, .far_edge_z = NAN,
                 .visible_right = true, .projector_lit = true,
                 .luma = 0.5, .ir = NAN, .texture = 0.1, .highlight = 0,
                 .u = u, .v = v, .border_dist = 1e9, .gt_measured = true,

@@ -67,7 +67,10 @@ typedef struct rsd_pixel_features {
         double near_edge_offset;  /* signed horizontal offset to the nearest edge of a nearer
                                    * surface, px; negative on the shadow side (nearer surface to
                                    * the right); INFINITY when there is none in the row */
-        double near_edge_z;       /* depth of that nearer surface, m (NAN when none) */
+        double near_edge_z;       /* depth of that nearer surface, m (NAN when none or when the
+                                   * pixel is on the nearer surface itself) */
+        double far_edge_z;        /* on the nearer surface's side of that jump: the depth of the
+                                   * farther surface across it, m (NAN otherwise) */
         bool visible_right;       /* seen by the second imager (geometric occlusion scan) */
         bool projector_lit;       /* reached by the projector (scan with the projector offset) */
         double luma;              /* registered colour luma, 0..1 */
@@ -89,7 +92,7 @@ enum {
         RSD_EFFECT_READS_THETA = 1u << 1,
         RSD_EFFECT_READS_THETA_XY = 1u << 2,
         RSD_EFFECT_READS_EDGE_DIST = 1u << 3,
-        RSD_EFFECT_READS_NEAR_EDGE = 1u << 4,   /* near_edge_offset and near_edge_z */
+        RSD_EFFECT_READS_NEAR_EDGE = 1u << 4,   /* near_edge_offset, near_edge_z, far_edge_z */
         RSD_EFFECT_READS_VISIBLE_RIGHT = 1u << 5,
         RSD_EFFECT_READS_PROJECTOR_LIT = 1u << 6,
         RSD_EFFECT_READS_LUMA = 1u << 7,
@@ -137,6 +140,15 @@ void rsd_pred_add_var_d(rsd_pixel_pred *p, double var_d);
 void rsd_pred_add_sigma_z(rsd_pixel_pred *p, const rsd_effect_ctx *c, double sigma_z);
 void rsd_pred_add_bias_d(rsd_pixel_pred *p, double b_d);
 void rsd_pixel_pred_finish(rsd_pixel_pred *p, const rsd_effect_ctx *c);
+/* The prediction split by a band of ±band_px around the clean disparity c->d (the same split
+ * the measured statistics get, stats.h rsd_stats_acc_set_reference): *q the probability that a
+ * valid return falls outside the band (a flip to the other surface, an in-between value far
+ * from both, a Gaussian tail), *v_in the depth variance of the returns inside it (m², the
+ * main component's Gaussian truncated to the band, plus whatever of the mixture falls inside).
+ * After rsd_pixel_pred_finish(). -EINVAL when band_px <= 0 or the prediction has no valid
+ * component. */
+int rsd_pixel_pred_band(const rsd_pixel_pred *p, const rsd_effect_ctx *c, double band_px, double *q,
+                        double *v_in);
 
 /* One parameter; def/lo/hi are indexed by rsd_noise_camera_kind. */
 typedef struct rsd_effect_param {

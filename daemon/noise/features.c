@@ -221,15 +221,15 @@ static bool is_jump(const edge_ctx *e, float za, float zb) {
 
 /* Tangent endpoints along one axis: walk up to r px each way while the chain stays on one
  * surface (valid, no jump between consecutive pixels), so differences never cross an edge. */
-static void reach(const float *z, int width, int height, int u, int v, int du, int dv, int r,
-                  const edge_ctx *e, int *ret_u, int *ret_v) {
+static void reach(const float *z, const uint8_t *cls, int width, int height, int u, int v, int du, int dv,
+                  int r, const edge_ctx *e, int *ret_u, int *ret_v) {
         int cu = u, cv = v;
         for (int k = 1; k <= r; k++) {
                 int nu = u + k * du, nv = v + k * dv;
                 if (nu < 0 || nv < 0 || nu >= width || nv >= height)
                         break;
                 if (is_jump(e, z[(size_t)cv * width + cu], z[(size_t)nv * width + nu]) ||
-                    !depth_ok(z[(size_t)nv * width + nu]))
+                    !depth_ok(z[(size_t)nv * width + nu]) || (cls && cls[(size_t)nv * width + nu] != 1))
                         break;
                 cu = nu;
                 cv = nv;
@@ -254,13 +254,16 @@ static void compute_normals(const rsd_features_input *in, const edge_ctx *e, int
         for (int v = 0; v < h; v++)
                 for (int u = 0; u < w; u++) {
                         size_t i = (size_t)v * w + u;
-                        if (!depth_ok(in->depth_m[i]))
+                        /* a filled pixel's depth is the fill's guess (a smooth ramp across a
+                         * shadow or a dropout), not a surface: no normal there, and none through it */
+                        const uint8_t *cls = in->pixel_class;
+                        if (!depth_ok(in->depth_m[i]) || (cls && cls[i] != 1))
                                 continue;
                         int u0, v0, u1, v1, u2, v2, u3, v3;
-                        reach(in->depth_m, w, h, u, v, -1, 0, r, e, &u0, &v0);
-                        reach(in->depth_m, w, h, u, v, +1, 0, r, e, &u1, &v1);
-                        reach(in->depth_m, w, h, u, v, 0, -1, r, e, &u2, &v2);
-                        reach(in->depth_m, w, h, u, v, 0, +1, r, e, &u3, &v3);
+                        reach(in->depth_m, cls, w, h, u, v, -1, 0, r, e, &u0, &v0);
+                        reach(in->depth_m, cls, w, h, u, v, +1, 0, r, e, &u1, &v1);
+                        reach(in->depth_m, cls, w, h, u, v, 0, -1, r, e, &u2, &v2);
+                        reach(in->depth_m, cls, w, h, u, v, 0, +1, r, e, &u3, &v3);
                         if (u0 == u1 || v2 == v3)
                                 continue;       /* an isolated column or row: no normal */
                         double a[3], b[3], c[3], dd[3], tx[3], ty[3], n[3], P[3];

@@ -109,6 +109,23 @@ void rsd_fit_features_from_planes(const rsd_features *feat, size_t i, rsd_pixel_
                         if (isfinite(ze) && ze > 0)
                                 out->near_edge_z = ze;
                 }
+        } else if (isfinite(out->near_edge_offset) && side > 0) {
+                /* on the nearer surface: the farther one is across the jump next to its border
+                 * column ue, on the side away from this pixel (either side at the border) */
+                long ue = lround(u - out->near_edge_offset);
+                const float *zr = rsd_features_plane(feat, RSD_FEAT_Z) + (size_t)v * (size_t)W;
+                float zn = ue >= 0 && ue < W ? zr[ue] : NAN, best = NAN;
+                for (int k = -1; k <= 1; k += 2) {
+                        long uf = ue + k;
+                        if ((out->near_edge_offset > 0 && k > 0) || (out->near_edge_offset < 0 && k < 0) ||
+                            uf < 0 || uf >= W)
+                                continue;
+                        float zf = zr[uf];
+                        if (isfinite(zf) && zf > zn && !(zf <= best))
+                                best = zf;
+                }
+                if (isfinite(best) && isfinite(zn) && best > zn)
+                        out->far_edge_z = best;
         }
         float vis = PL(RSD_FEAT_VISIBLE), lit = PL(RSD_FEAT_PROJECTOR_LIT);
         out->visible_right = isnan(vis) || vis != 0;
@@ -184,10 +201,14 @@ int rsd_fit_data_add_stats(rsd_fit_data *d, const char *scene_id, const rsd_nois
                 p->mean_r = nv > 0 ? st->mean_offset_m[i] : 0.0;
                 double sd = st->std_m[i];
                 p->m2 = nv >= 2 && isfinite(sd) ? (nv - 1) * sd * sd : 0.0;
+                p->n_out = st->n_outlier ? st->n_outlier[i] : 0;
+                p->m2_in = st->m2_in ? st->m2_in[i] : p->m2;
         }
         int r = push_scene(d, scene_id, cam, px, got);
         if (r < 0)
                 free(px);
+        else if (st->n_outlier)
+                d->scenes[d->n_scenes - 1].band_px = st->band_px;
         return r;
 }
 
@@ -207,19 +228,77 @@ static inline double bernoulli_nll(double p, const rsd_fit_pixel *x) {
         return -(a + b);
 }
 
-static inline double gauss_nll(const rsd_pixel_pred *pr, const rsd_fit_pixel *x, double quant_var) {
+/* The valid-depth term of fit.h for a pixel of a scene with band band_px (0: no split). */
+static inline double gauss_nll(const rsd_pixel_pred *pr, const rsd_fit_pixel *x, const rsd_effect_ctx *c,
+                               double quant_var, double band_px) {
         int nv = x->n - x->k;
-        if (nv <= 1 || !isfinite(pr->mean_z) || !isfinite(pr->std_z))
+        if (!isfinite(pr->mean_z) || !isfinite(pr->std_z))
                 return 0;
-        /* temporal channel only: the n_v − 1 deviations from the pixel's own mean (fit.h) */
-        double var = pr->std_z * pr->std_z + quant_var + 1e-18;
-        return 0.5 * (nv - 1) * log(2 * M_PI * var) + x->m2 / (2 * var);
+        if (!(band_px > 0)) {
+                if (nv <= 1)
+                        return 0;
+                /* temporal channel only: the n_v − 1 deviations from the pixel's own mean */
+                double var = pr->std_z * pr->std_z + quant_var + 1e-18;
+                return 0.5 * (nv - 1) * log(2 * M_PI * var) + x->m2 / (2 * var);
+        }
+        if (nv <= 0)
+                return 0;
+        double q, vin;
+        if (rsd_pixel_pred_band(pr, c, band_px, &q, &vin) < 0)
+                return 0;
+        q = clamp_p(q);
+        int nin = nv - x->n_out;
+        double out = -((x->n_out > 0 ? x->n_out * log(q) : 0) + (nin > 0 ? nin * log1p(-q) : 0));
+        if (nin >= 2) {
+                double var = vin + quant_var + 1e-18;
+                out += 0.5 * (nin - 1) * log(2 * M_PI * var) + x->m2_in / (2 * var);
+        }
+        return out;
 }
 
-void rsd_fit_pixel_nll(const rsd_pixel_pred *pr, const rsd_fit_pixel *x, double depth_scale,
+static void scene_ctx(const rsd_fit_scene *sc, const rsd_fit_pixel *x, rsd_effect_ctx *c) {
+        c->cam = &sc->cam;
+        c->f = &x->f;
+        c->z = x->f.z;
+        c->fB = sc->cam.fx * sc->cam.baseline_m;
+        c->d = c->fB / c->z;
+}
+
+void rsd_fit_pixel_nll(const rsd_pixel_pred *pr, const rsd_fit_pixel *x, const rsd_fit_scene *sc,
                        double *dropout, double *depth) {
+        rsd_effect_ctx c;
+        scene_ctx(sc, x, &c);
         *dropout = bernoulli_nll(pr->p, x);
-        *depth = gauss_nll(pr, x, depth_scale * depth_scale / 12.0);
+        double u = sc->cam.depth_scale;
+        *depth = gauss_nll(pr, x, &c, u * u / 12.0, sc->band_px);
+}
+
+int rsd_fit_pixel_terms(const rsd_pixel_pred *pr, const rsd_fit_pixel *x, const rsd_fit_scene *sc,
+                        rsd_fit_terms *t) {
+        rsd_effect_ctx c;
+        scene_ctx(sc, x, &c);
+        double u = sc->cam.depth_scale, qv = u * u / 12.0;
+        int nv = x->n - x->k;
+        *t = (rsd_fit_terms){ .p = pr->p, .dropout = bernoulli_nll(pr->p, x),
+                              .depth = gauss_nll(pr, x, &c, qv, sc->band_px), .q = NAN, .v = NAN,
+                              .n_in = nv, .n_out = 0, .m2 = x->m2 };
+        bool ok = nv > 0 && isfinite(pr->mean_z) && isfinite(pr->std_z);
+        if (!ok)
+                return 0;
+        t->mu = pr->mean_z - x->f.z;
+        if (sc->band_px > 0) {
+                double q, vin;
+                if (rsd_pixel_pred_band(pr, &c, sc->band_px, &q, &vin) < 0)
+                        return 0;
+                t->q = clamp_p(q);
+                t->v = vin + qv + 1e-18;
+                t->n_out = x->n_out;
+                t->n_in = nv - x->n_out;
+                t->m2 = x->m2_in;
+        } else {
+                t->v = pr->std_z * pr->std_z + qv + 1e-18;
+        }
+        return 0;
 }
 
 /* ---- evaluation engine ----
@@ -492,7 +571,7 @@ static void job_full(void *arg, int b) {
                 for (int k = 0; k < e->n_eff; k++)
                         e->eff[k]->predict(&c, J->x + e->off[k], &pr);
                 rsd_pixel_pred_finish(&pr, &c);
-                part_add(&a, x, bernoulli_nll(pr.p, x), gauss_nll(&pr, x, B->qv));
+                part_add(&a, x, bernoulli_nll(pr.p, x), gauss_nll(&pr, x, &c, B->qv, B->sc->band_px));
         }
         e->parts[b] = a;
 }
@@ -517,7 +596,7 @@ static void job_build(void *arg, int b) {
                         rsd_pixel_pred fin = pr;
                         rsd_pixel_pred_finish(&fin, &c);
                         r->keep = isnan(fin.mean_z) ? 0.0 : pr.keep;
-                        r->var_d = gauss_nll(&fin, x, B->qv);
+                        r->var_d = gauss_nll(&fin, x, &c, B->qv, B->sc->band_px);
                         /* the Bernoulli term where the varied effect does not act (keep 1):
                          * most pixels for invalid_band and occlusion_shadow */
                         double p = 1.0 - r->keep;
@@ -564,7 +643,7 @@ static void job_cached(void *arg, int b) {
                         if (e->excl[k])
                                 e->eff[k]->predict(&c, J->x + e->off[k], &pr);
                 rsd_pixel_pred_finish(&pr, &c);
-                part_add(&a, x, bernoulli_nll(pr.p, x), gauss_nll(&pr, x, B->qv));
+                part_add(&a, x, bernoulli_nll(pr.p, x), gauss_nll(&pr, x, &c, B->qv, B->sc->band_px));
         }
         e->parts[b] = a;
 }
@@ -587,25 +666,42 @@ static inline void pred_merge(rsd_pixel_pred *acc, const rsd_pixel_pred *s) {
         }
 }
 
-/* What the likelihood sees of a prediction. */
+/* What the likelihood sees of a prediction: dropout p; with a band (fit.h) the outlier
+ * probability q and the inliers' variance v with their counts, else the variance v of every
+ * valid sample; μ, the mean offset, is not scored. */
 typedef struct lik_pt {
-        double p, mu, v;
+        double p, mu, v, q;
+        int nv, n_in, n_out;
+        double m2;
         bool ok;                /* a Gaussian term (valid samples and a valid component) */
+        bool band;
 } lik_pt;
 
-static inline lik_pt lik_of(const rsd_pixel_pred *pr, const rsd_fit_pixel *x, double qv) {
-        lik_pt l = { .p = clamp_p(pr->p) };
-        l.ok = x->n - x->k > 0 && isfinite(pr->mean_z) && isfinite(pr->std_z);
+static inline lik_pt lik_of(const rsd_pixel_pred *pr, const rsd_fit_pixel *x, const rsd_effect_ctx *c, double qv,
+                            double band_px) {
+        lik_pt l = { .p = clamp_p(pr->p), .nv = x->n - x->k };
+        l.ok = l.nv > 0 && isfinite(pr->mean_z) && isfinite(pr->std_z);
+        l.n_in = l.nv;
+        l.m2 = x->m2;
         if (l.ok) {
                 l.mu = pr->mean_z - x->f.z;
                 l.v = pr->std_z * pr->std_z + qv + 1e-18;
+                double q, vin;
+                if (band_px > 0 && rsd_pixel_pred_band(pr, c, band_px, &q, &vin) == 0) {
+                        l.band = true;
+                        l.q = clamp_p(q);
+                        l.v = vin + qv + 1e-18;
+                        l.n_out = x->n_out;
+                        l.n_in = l.nv - x->n_out;
+                        l.m2 = x->m2_in;
+                }
         }
         return l;
 }
 
 static size_t jac_scratch_size(const engine *e, int nq) {
         size_t sz = (size_t)(2 * (e->n_eff > 0 ? e->n_eff : 1)) * sizeof(rsd_pixel_pred) +
-                    (size_t)(3 * (nq > 0 ? nq : 1)) * sizeof(double) + (size_t)(nq > 0 ? nq : 1) * sizeof(int);
+                    (size_t)(4 * (nq > 0 ? nq : 1)) * sizeof(double) + (size_t)(nq > 0 ? nq : 1) * sizeof(int);
         return (sz + 15) & ~(size_t)15; /* blocks' scratch stays aligned */
 }
 
@@ -625,8 +721,8 @@ static void job_jac(void *arg, int b) {
         double *F = g + nq, *jumps = F + nq * nq;
         rsd_pixel_pred *con = (rsd_pixel_pred *)(J->scratch + (size_t)b * J->scratch_sz);
         rsd_pixel_pred *rest = con + (ne > 0 ? ne : 1);
-        double *Jp = (double *)(rest + (ne > 0 ? ne : 1)), *Jm = Jp + nq, *Jv = Jm + nq;
-        int *nz = (int *)(Jv + nq);
+        double *Jp = (double *)(rest + (ne > 0 ? ne : 1)), *Jm = Jp + nq, *Jv = Jm + nq, *Jq = Jv + nq;
+        int *nz = (int *)(Jq + nq);
         nll_part a = { 0 };
         for (size_t i = B->lo; i < B->hi; i++) {
                 const rsd_fit_pixel *x = &B->sc->px[i];
@@ -641,14 +737,18 @@ static void job_jac(void *arg, int b) {
                 }
                 rsd_pixel_pred_finish(&pr, &c);
                 part_add(&a, x, 0, 0); /* counts only: the NLL comes from full passes */
-                lik_pt l0 = lik_of(&pr, x, B->qv);
+                lik_pt l0 = lik_of(&pr, x, &c, B->qv, B->sc->band_px);
                 int nv = x->n - x->k;
                 double dlp = -x->k / l0.p + nv / (1 - l0.p), Ip = x->n / (l0.p * (1 - l0.p));
-                double dlm = 0, dlv = 0, Im = 0, Iv = 0;
-                if (l0.ok && nv >= 2) {
+                double dlm = 0, dlv = 0, Im = 0, Iv = 0, dlq = 0, Iq = 0;
+                if (l0.ok && l0.n_in >= 2) {
                         /* the temporal term has no μ: only the variance is informed */
-                        dlv = (nv - 1) / (2 * l0.v) - x->m2 / (2 * l0.v * l0.v);
-                        Iv = (nv - 1) / (2 * l0.v * l0.v);
+                        dlv = (l0.n_in - 1) / (2 * l0.v) - l0.m2 / (2 * l0.v * l0.v);
+                        Iv = (l0.n_in - 1) / (2 * l0.v * l0.v);
+                }
+                if (l0.ok && l0.band) {
+                        dlq = -l0.n_out / l0.q + l0.n_in / (1 - l0.q);
+                        Iq = nv / (l0.q * (1 - l0.q));
                 }
                 /* the perturbed effect's own contribution first: unchanged → no derivative;
                  * only its keep changed → only p moves, from the others' keep (no finish) */
@@ -667,7 +767,7 @@ static void job_jac(void *arg, int b) {
                                 rest_of = k;
                                 have_rest = false;
                         }
-                        Jp[q] = Jm[q] = Jv[q] = 0;
+                        Jp[q] = Jm[q] = Jv[q] = Jq[q] = 0;
                         rsd_pixel_pred pc = PRED_INIT;
                         e->eff[k]->predict(&c, J->q_pp + (size_t)q * (size_t)e->max_eff_par, &pc);
                         const rsd_pixel_pred *b0 = &con[k];
@@ -701,8 +801,9 @@ static void job_jac(void *arg, int b) {
                         rsd_pixel_pred p1 = rest[0];
                         pred_merge(&p1, &pc);
                         rsd_pixel_pred_finish(&p1, &c);
-                        lik_pt l1 = lik_of(&p1, x, B->qv);
-                        if (l1.ok != l0.ok || fabs(l1.p - l0.p) > JUMP_P ||
+                        lik_pt l1 = lik_of(&p1, x, &c, B->qv, B->sc->band_px);
+                        if (l1.ok != l0.ok || l1.band != l0.band || fabs(l1.p - l0.p) > JUMP_P ||
+                            (l0.band && fabs(l1.q - l0.q) > JUMP_P) ||
                             (l0.ok && (fabs(l1.v - l0.v) > 0.25 * l0.v ||
                                        fabs(l1.mu - l0.mu) > 0.25 * sqrt(l0.v)))) {
                                 jumps[q] += 1;
@@ -712,19 +813,21 @@ static void job_jac(void *arg, int b) {
                         if (l0.ok) {
                                 Jm[q] = (l1.mu - l0.mu) / h;
                                 Jv[q] = (l1.v - l0.v) / h;
+                                if (l0.band)
+                                        Jq[q] = (l1.q - l0.q) / h;
                         }
-                        if (Jp[q] != 0 || Jm[q] != 0 || Jv[q] != 0)
+                        if (Jp[q] != 0 || Jm[q] != 0 || Jv[q] != 0 || Jq[q] != 0)
                                 nz[n_nz++] = q;
                 }
                 /* only the parameters that move this pixel (nz ascending) */
                 for (int a1 = 0; a1 < n_nz; a1++) {
                         int q = nz[a1];
-                        g[q] += dlp * Jp[q] + dlm * Jm[q] + dlv * Jv[q];
-                        double ap = Ip * Jp[q], am = Im * Jm[q], av = Iv * Jv[q];
+                        g[q] += dlp * Jp[q] + dlm * Jm[q] + dlv * Jv[q] + dlq * Jq[q];
+                        double ap = Ip * Jp[q], am = Im * Jm[q], av = Iv * Jv[q], aq = Iq * Jq[q];
                         double *Fq = F + (size_t)q * (size_t)nq;
                         for (int a2 = a1; a2 < n_nz; a2++) {
                                 int r = nz[a2];
-                                Fq[r] += ap * Jp[r] + am * Jm[r] + av * Jv[r];
+                                Fq[r] += ap * Jp[r] + am * Jm[r] + av * Jv[r] + aq * Jq[r];
                         }
                 }
         }
@@ -1538,13 +1641,13 @@ int rsd_fit_split(const char *const *ids, int n, double val_frac, const char *co
                 return 0;
         }
         if (!(val_frac > 0))
-                val_frac = 0.2;
+                val_frac = 0.5;
         if (val_frac > 1)
                 val_frac = 1;
         int nv = (int)lround(val_frac * n);
         if (n >= 2) {
-                if (nv < 1)
-                        nv = 1;
+                if (nv < (n >= 3 ? 2 : 1))
+                        nv = n >= 3 ? 2 : 1;
                 if (nv > n - 1)
                         nv = n - 1;
         } else

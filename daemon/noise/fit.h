@@ -9,10 +9,23 @@
  *
  * LIKELIHOOD (negative log, summed over pixels; reported per pixel-frame, i.e. / Σ n):
  *   - dropout: Bernoulli, −[k ln p + (n − k) ln(1 − p)], p clamped to [1e-6, 1 − 1e-6];
- *   - valid depth, TEMPORAL CHANNEL ONLY: the n_v − 1 deviations of the valid samples from
- *     the pixel's own mean are Gaussian with variance v = std_z² + u²/12 (u = depth_scale:
- *     Sheppard's correction for the Z16 rounding of the measurements):
- *       ½ (n_v − 1) ln(2π v) + M2 / (2v)       (pixels with n_v >= 2).
+ *   - valid depth, TEMPORAL CHANNEL ONLY, split by a band. A scene measured with a band
+ *     (rsd_fit_scene.band_px > 0, RSD_FIT_BAND_PX: the daemon's statistics count, per pixel,
+ *     the valid samples whose disparity is more than band_px from the ground truth's as
+ *     outliers, and keep the moments of the others) is scored as a two-part law:
+ *       outliers: Bernoulli over the n_v valid samples, −[n_out ln q + (n_v − n_out) ln(1 − q)],
+ *         q = P(a valid return falls outside the band) (rsd_pixel_pred_band(): the mixture's
+ *         flips to the other surface and in-between values beyond the band, the Gaussian's
+ *         tails), clamped as p;
+ *       inliers: the n_in − 1 deviations of the inliers from their own mean are Gaussian with
+ *         variance v = v_in + u²/12 (v_in: the main component truncated to the band, plus the
+ *         mixture's part inside it; u = depth_scale, Sheppard's correction for the Z16
+ *         rounding of the measurements):  ½ (n_in − 1) ln(2π v) + M2_in / (2v).
+ *     This is the mixture's own shape, not its moments: a pixel that flips to a surface 1 m
+ *     away in 5% of its frames has a tight inlier spread and a few outliers, where a Gaussian
+ *     with the mixture's variance would predict a wide spread in every frame. Without a band
+ *     (band_px 0: hand-made data) the n_v − 1 deviations of all valid samples are Gaussian
+ *     with the moment-matched variance std_z² + u²/12:  ½ (n_v − 1) ln(2π v) + M2 / (2v).
  *     The static channel, the pixel mean against the GT (r̄ − μ), is not scored: a median
  *     proxy GT absorbs static errors, and where it is filled or smoothed (holes, edge ramps)
  *     the offset is the GT's error, not the camera's noise; scoring it let a few such pixels
@@ -20,16 +33,15 @@
  *     dropout regions (effects.md §5.1: report temporal and static channels apart). So the
  *     bias effects (subpixel_ripple, calibration_warp) are not identified by a fit; compare.h
  *     still scores the full distribution, static offsets included.
- *     APPROXIMATION: edge_flying_pixels' mixture enters only through its mean and variance
- *     (mean_z, std_z of rsd_pixel_pred), not as a mixture density.
  *   - a pixel whose prediction has no valid component (p = 1, bias pushing the match out)
  *     contributes only the clamped Bernoulli term.
  *
  * OPTIMIZER. Sweeps of two phases, in transformed coordinates t (log space when the
  * parameter's lower bound is > 0 (scales), linear otherwise):
  *   1. Fisher scoring with Levenberg–Marquardt damping: per pixel, forward differences
- *      (1e-6 of each transformed range) of the predicted (p, μ, v) give the gradient g of the
- *      NLL and its expected information F = Σ Jᵀ diag(n/(p(1−p)), n_v/v, n_v/(2v²)) J. The
+ *      (1e-6 of each transformed range) of the predicted (p, q, v) give the gradient g of the
+ *      NLL and its expected information F = Σ Jᵀ diag(n/(p(1−p)), n_v/(q(1−q)), (n_in − 1)/(2v²)) J
+ *      (of (p, q, v); without a band, (p, v)). The
  *      damped step (F + λ·diag F) δ = −g is projected onto the bounds; the minimum of the
  *      parabola through f(0), g·δ and f(δ) corrects its length where F misjudges the
  *      curvature (a misspecified model). Iterates until a step moves no parameter by more
@@ -89,11 +101,15 @@ typedef struct rsd_fit_pixel {
         int32_t k;              /* dropouts, 0..n */
         double mean_r;          /* mean residual (raw − GT) of the n − k valid samples, m */
         double m2;              /* Σ (raw − mean)² over the valid samples, m² */
+        /* With the scene's band (band_px > 0, LIKELIHOOD): */
+        int32_t n_out;          /* valid samples outside the band, 0..n − k */
+        double m2_in;           /* Σ (raw − mean of the inliers)² over the inliers, m² */
 } rsd_fit_pixel;
 
 typedef struct rsd_fit_scene {
         char *id;
         rsd_noise_camera cam;
+        double band_px;         /* the statistics' band (stats.h), px; 0: not split */
         rsd_fit_pixel *px;
         size_t n_px;
 } rsd_fit_scene;
@@ -120,8 +136,9 @@ void rsd_fit_subsample_init(rsd_fit_subsample *s);
 
 /* The feature planes of pixel i as the effects' per-pixel struct: angles deg → rad (NaN → 0,
  * fronto-parallel), RSD_FEATURE_FAR/NaN edge distances → INFINITY, near_edge_z read from the
- * z plane at the nearer surface's first column u − edge_offset (NAN on the nearer side or
- * when there is none), texture from colour else IR texture, highlight from colour else IR
+ * z plane at the nearer surface's first column u_e = u − edge_offset (NAN on the nearer side or
+ * when there is none), far_edge_z on the nearer side from the column across the jump next to
+ * u_e (the farther of u_e ± 1 away from the pixel), texture from colour else IR texture, highlight from colour else IR
  * saturation, missing photometry → the neutral values of rsd_pixel_features_init(), ir NaN
  * when not recorded, gt_measured = (gt_class == 1). */
 void rsd_fit_features_from_planes(const rsd_features *feat, size_t i, rsd_pixel_features *out);
@@ -151,10 +168,28 @@ int rsd_fit_nll_eval(const rsd_noise_model *m, const rsd_fit_data *d, const bool
                      rsd_fit_nll *ret);
 
 /* One pixel's two NLL terms (nats, summed over its frames) under a prediction, exactly as
- * rsd_fit_nll_eval() adds them up; depth_scale is its scene's camera's. For per-pixel
- * comparisons of models (diagnose.h). */
-void rsd_fit_pixel_nll(const rsd_pixel_pred *pr, const rsd_fit_pixel *x, double depth_scale,
+ * rsd_fit_nll_eval() adds them up, for a pixel of scene sc. For per-pixel comparisons of
+ * models (diagnose.h). */
+void rsd_fit_pixel_nll(const rsd_pixel_pred *pr, const rsd_fit_pixel *x, const rsd_fit_scene *sc,
                        double *dropout, double *depth);
+
+/* What the likelihood sees of one pixel under a prediction: its terms and the quantities of
+ * the valid-depth term: outlier probability q (NAN without a band or a valid component), the
+ * variance v it scores (inliers' with a band; NAN without a valid component), and the data it
+ * scores them on (n_in samples with sum of squared deviations m2, n_out outliers). */
+typedef struct rsd_fit_terms {
+        double dropout, depth;  /* nats, as rsd_fit_pixel_nll() */
+        double p, q, v, mu;
+        int n_in, n_out;
+        double m2;
+} rsd_fit_terms;
+int rsd_fit_pixel_terms(const rsd_pixel_pred *pr, const rsd_fit_pixel *x, const rsd_fit_scene *sc,
+                        rsd_fit_terms *t);
+
+/* The band of the statistics the daemon measures (rsd_stats_acc_set_reference): ±1 px of
+ * disparity around the ground truth's. A stereo match more than a pixel off is a different
+ * match (the benchmarks' "bad-1"), 5–12 σ of the D4xx's subpixel noise. */
+#define RSD_FIT_BAND_PX 1.0
 
 typedef struct rsd_fit_options {
         const bool *use_scene;  /* per scene of the data; NULL: all (pass !is_val for training) */
@@ -198,8 +233,9 @@ int rsd_fit_model(rsd_noise_model *m, const rsd_fit_data *d, const rsd_fit_optio
 
 /* Held-out split by scene. is_val[i] for ids[0..n). Without an explicit list: scenes ranked
  * by a 64-bit hash of their id (FNV-1a + splitmix64 finaliser; ties by strcmp), the first
- * round(val_frac·n) are validation, at least 1 and at most n − 1 when n >= 2 (none when
- * n == 1); independent of the order of ids. val_frac <= 0 means 0.2. With val_ids
+ * round(val_frac·n) are validation, at least 2 when n >= 3 (1 when n == 2) and at most n − 1
+ * (none when n == 1); independent of the order of ids. val_frac <= 0 means 0.5: the diagnosis
+ * resamples whole held-out scenes (diagnose.h), so the default split holds several. With val_ids
  * (n_val > 0): exactly those are validation. -EINVAL (NULL, duplicate id, explicit list
  * covering every scene), -ENOENT (an explicit id not among ids). */
 int rsd_fit_split(const char *const *ids, int n, double val_frac, const char *const *val_ids,

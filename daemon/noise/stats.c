@@ -39,7 +39,44 @@ void rsd_stats_acc_done(rsd_stats_acc *a) {
         free(a->m4);
         free(a->zmin);
         free(a->zmax);
+        rsd_band_acc_done(&a->band);
         *a = (rsd_stats_acc){ 0 };
+}
+
+int rsd_band_acc_init(rsd_band_acc *b, size_t n, const float *ref_m, double fB, double band_px) {
+        if (!b || !ref_m || !(fB > 0) || !isfinite(fB) || !(band_px > 0) || !isfinite(band_px))
+                return -EINVAL;
+        rsd_band_acc t = { .fB = fB, .band_px = band_px };
+        t.ref_disp = malloc((n ? n : 1) * sizeof(float));
+        t.n_out = calloc(n ? n : 1, sizeof(double));
+        t.n_in = calloc(n ? n : 1, sizeof(double));
+        t.mean_in = calloc(n ? n : 1, sizeof(double));
+        t.m2_in = calloc(n ? n : 1, sizeof(double));
+        if (!t.ref_disp || !t.n_out || !t.n_in || !t.mean_in || !t.m2_in) {
+                rsd_band_acc_done(&t);
+                return -ENOMEM;
+        }
+        for (size_t i = 0; i < n; i++)
+                t.ref_disp[i] = isfinite(ref_m[i]) && ref_m[i] > 0 ? (float)(fB / ref_m[i]) : NAN;
+        *b = t;
+        return 0;
+}
+
+void rsd_band_acc_done(rsd_band_acc *b) {
+        if (!b)
+                return;
+        free(b->ref_disp);
+        free(b->n_out);
+        free(b->n_in);
+        free(b->mean_in);
+        free(b->m2_in);
+        *b = (rsd_band_acc){ 0 };
+}
+
+int rsd_stats_acc_set_reference(rsd_stats_acc *a, const float *ref_m, double fB, double band_px) {
+        if (!a || !a->n_valid || a->n_frames > 0 || a->band.ref_disp)
+                return -EINVAL;
+        return rsd_band_acc_init(&a->band, (size_t)a->width * a->height, ref_m, fB, band_px);
 }
 
 int rsd_stats_acc_add(rsd_stats_acc *a, const uint16_t *z16) {
@@ -67,6 +104,8 @@ int rsd_stats_acc_add(rsd_stats_acc *a, const uint16_t *z16) {
                         a->zmin[i] = raw;
                 if (raw > a->zmax[i])
                         a->zmax[i] = raw;
+                if (a->band.ref_disp)
+                        rsd_band_acc_add(&a->band, i, x);
         }
         a->n_frames++;
         return 0;
@@ -74,7 +113,9 @@ int rsd_stats_acc_add(rsd_stats_acc *a, const uint16_t *z16) {
 
 int rsd_stats_acc_merge(rsd_stats_acc *dst, const rsd_stats_acc *src) {
         if (!dst || !src || !dst->n_valid || !src->n_valid || dst->width != src->width ||
-            dst->height != src->height || dst->depth_scale != src->depth_scale)
+            dst->height != src->height || dst->depth_scale != src->depth_scale ||
+            !dst->band.ref_disp != !src->band.ref_disp ||
+            (dst->band.ref_disp && (dst->band.fB != src->band.fB || dst->band.band_px != src->band.band_px)))
                 return -EINVAL;
         if ((int64_t)dst->n_frames + src->n_frames > INT32_MAX)
                 return -EOVERFLOW;
@@ -103,6 +144,18 @@ int rsd_stats_acc_merge(rsd_stats_acc *dst, const rsd_stats_acc *src) {
                         dst->mean[i] += d * nb / nx;
                 }
                 dst->n_valid[i] += src->n_valid[i];
+                if (dst->band.ref_disp) {
+                        rsd_band_acc *x = &dst->band;
+                        const rsd_band_acc *y = &src->band;
+                        double ia = x->n_in[i], ib = y->n_in[i], ix = ia + ib;
+                        if (ib > 0) {
+                                double d = y->mean_in[i] - x->mean_in[i];
+                                x->m2_in[i] += y->m2_in[i] + d * d * ia * ib / ix;
+                                x->mean_in[i] += d * ib / ix;
+                        }
+                        x->n_in[i] = ix;
+                        x->n_out[i] += y->n_out[i];
+                }
                 if (src->zmin[i] < dst->zmin[i])
                         dst->zmin[i] = src->zmin[i];
                 if (src->zmax[i] > dst->zmax[i])
@@ -134,6 +187,9 @@ void rsd_stats_free(rsd_stats *s) {
         free(s->mode_gap_m);
         free(s->bimodal);
         free(s->range_m);
+        free(s->n_outlier);
+        free(s->mean_in_offset_m);
+        free(s->m2_in);
         *s = (rsd_stats){ 0 };
 }
 
@@ -163,6 +219,24 @@ int rsd_stats_finish(const rsd_stats_acc *a, const float *gt_m, const rsd_stats_
             !s.bimodality || !s.minor_share || !s.mode_gap_m || !s.bimodal || !s.range_m) {
                 rsd_stats_free(&s);
                 return -ENOMEM;
+        }
+        if (a->band.ref_disp) {
+                const rsd_band_acc *b = &a->band;
+                s.band_px = b->band_px;
+                s.n_outlier = malloc(n * sizeof(int32_t));
+                s.mean_in_offset_m = malloc(n * sizeof(float));
+                s.m2_in = malloc(n * sizeof(double));
+                if (!s.n_outlier || !s.mean_in_offset_m || !s.m2_in) {
+                        rsd_stats_free(&s);
+                        return -ENOMEM;
+                }
+                for (size_t i = 0; i < n; i++) {
+                        s.n_outlier[i] = (int32_t)b->n_out[i];
+                        s.m2_in[i] = b->n_in[i] >= 2 ? b->m2_in[i] : 0;
+                        s.mean_in_offset_m[i] = b->n_in[i] > 0 && gt_m && isfinite(gt_m[i]) && gt_m[i] > 0
+                                                        ? (float)(b->mean_in[i] - gt_m[i])
+                                                        : NAN;
+                }
         }
         for (size_t i = 0; i < n; i++) {
                 int32_t k = a->n_valid[i];

@@ -29,6 +29,31 @@ extern "C" {
 
 #define RSD_STATS_MAX_PIXELS (8192 * 8192)
 
+/* The band split of valid samples (fit.h LIKELIHOOD): a valid sample x at pixel i is an
+ * outlier when its disparity fB/x lies more than band_px from the reference's, else an inlier
+ * with moments of its own. Shared by these statistics and compare.h's accumulator. */
+typedef struct rsd_band_acc {
+        float *ref_disp;                /* per pixel, px; NaN: no reference there (inlier) */
+        double fB, band_px;
+        double *n_out, *n_in;           /* per pixel: counts */
+        double *mean_in, *m2_in;        /* per pixel, metres: the inliers' Welford sums */
+} rsd_band_acc;
+
+/* ref_m: metres, 0 or non-finite = no reference. -EINVAL, -ENOMEM (b untouched on failure). */
+int rsd_band_acc_init(rsd_band_acc *b, size_t n, const float *ref_m, double fB, double band_px);
+void rsd_band_acc_done(rsd_band_acc *b);
+static inline void rsd_band_acc_add(rsd_band_acc *b, size_t i, double x) {
+        float rd = b->ref_disp[i];
+        if (rd == rd && (b->fB / x - rd > b->band_px || rd - b->fB / x > b->band_px)) {
+                b->n_out[i] += 1;
+                return;
+        }
+        double ni = b->n_in[i] + 1, delta = x - b->mean_in[i];
+        b->mean_in[i] += delta / ni;
+        b->m2_in[i] += delta * (x - b->mean_in[i]);
+        b->n_in[i] = ni;
+}
+
 typedef struct rsd_stats_acc {
         int width, height;
         double depth_scale;             /* metres per Z16 unit */
@@ -36,11 +61,20 @@ typedef struct rsd_stats_acc {
         int32_t *n_valid;               /* per pixel */
         double *mean, *m2, *m3, *m4;    /* per pixel, metres: central moment sums */
         uint16_t *zmin, *zmax;          /* per pixel, Z16 of the valid samples */
+        /* With a reference (rsd_stats_acc_set_reference): each valid sample whose disparity
+         * fB/x lies more than band_px from the reference's is an outlier (a flip to another
+         * surface, a wild match), the others inliers with moments of their own. */
+        rsd_band_acc band;              /* band.ref_disp NULL: none */
 } rsd_stats_acc;
 
 /* -EINVAL (sizes, depth_scale), -ENOMEM. */
 int rsd_stats_acc_init(rsd_stats_acc *a, int width, int height, double depth_scale);
 void rsd_stats_acc_done(rsd_stats_acc *a);
+/* Splits the samples added from now on into inliers and outliers against ref_m (metres, 0 or
+ * non-finite: no reference at that pixel, every sample an inlier): a sample x is an outlier
+ * when |fB/x − fB/ref| > band_px. Call before the first frame. -EINVAL (bad fB, band_px <= 0,
+ * frames already added), -ENOMEM. */
+int rsd_stats_acc_set_reference(rsd_stats_acc *a, const float *ref_m, double fB, double band_px);
 /* Adds one width·height Z16 frame. */
 int rsd_stats_acc_add(rsd_stats_acc *a, const uint16_t *z16);
 /* dst += src (disjoint frame sets of the same scene); -EINVAL when sizes or scales differ. */
@@ -69,6 +103,12 @@ typedef struct rsd_stats {
         float *mode_gap_m;              /* NaN as bimodality */
         uint8_t *bimodal;               /* 0/1 */
         float *range_m;                 /* max − min of the valid samples; NaN if none */
+        /* With a reference (else NULL): outliers, and the inliers' mean offset from the GT and
+         * their sum of squared deviations from their own mean (metres², 0 if fewer than 2). */
+        int32_t *n_outlier;
+        float *mean_in_offset_m;        /* NaN without inliers or GT */
+        double *m2_in;
+        double band_px;
 } rsd_stats;
 
 /* gt_m: the proxy GT (metres, 0 = hole) or NULL (mean_offset_m all NaN); p may be NULL.

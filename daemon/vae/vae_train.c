@@ -294,7 +294,7 @@ int rsd_vae_train_run(rsd_job_ctx *c) {
                                  "validation), got %d", n);
                 goto out;
         }
-        if ((k = rsd_model_job_split(c, ids, n, is_val)) < 0)
+        if ((k = rsd_model_job_split(c, ids, n, 0.2, is_val)) < 0)
                 goto out;
 
         /* the scenes at the network's size, in memory: a quarter of the machine at most */

@@ -16,6 +16,7 @@ integration_tests = [
   ['test_watchdog', 120],
   ['test_consolidation', 240],
   ['test_noise_model', 400],
+  ['test_model_improve', 180],
   ['test_vae_train', 400],
   ['test_augment', 240],
   ['test_usb_camera', 300],
@@ -55,7 +56,23 @@ test('test_report_render', python,
 foreach effect : ['low_albedo_dropout', 'grazing_dropout', 'specular_dropout', 'textureless_dropout',
                   'range_limit', 'incidence_angle', 'edge_flying_pixels', 'none']
   test('hidden_' + effect, python,
-    args : [files('test_hidden_effects.py'), effect],
+    args : [files('test_hidden_effects.py'), '--truth', 'library', effect],
+    suite : 'integration',
+    timeout : 400,
+    env : integration_env,
+    depends : [rsdd, rsdctl],
+    workdir : meson.current_source_dir())
+endforeach
+
+# The same loop on misspecified truth: the simulator's independent implementations of the
+# hidden effects (rsdd --sim-truth alt, daemon/device/sim_truth_alt.h), whose functional forms
+# are not the library's. Not listed: specular_dropout, whose alt form (glossy surfaces facing
+# the projector) leaves no trace in the colour-only features the library's specular effect
+# reads; the loop finds nothing there (see the README's "What is not yet done").
+foreach effect : ['low_albedo_dropout', 'grazing_dropout', 'textureless_dropout', 'range_limit',
+                  'edge_flying_pixels', 'none']
+  test('alt_hidden_' + effect, python,
+    args : [files('test_hidden_effects.py'), '--truth', 'alt', effect],
     suite : 'integration',
     timeout : 400,
     env : integration_env,

@@ -1,7 +1,13 @@
-"""The noise-model loop of issue 4, shared by the tests that run it: record scenes whose
-truth is the default model plus a hidden effect (rsdd --sim-effects), consolidate them, fit
-the default model, diagnose, add the named effect, refit, and score the true model (the
-true effects at their true parameters) on the same held-out scenes."""
+"""The noise-model loop, shared by the tests that run it: record scenes whose truth is a base
+model plus a hidden effect, consolidate them, fit the default model, then diagnose, add the
+named effect and refit until the verdict is none (improve()), and, for the library's own
+truth, score the true model (the true effects at their true parameters) on the same held-out
+scenes.
+
+Two truths (rsdd --sim-truth): "library", sampled from the same effect library the fitter
+uses (--sim-effects default,EFFECT with visible parameters), and "alt", the simulator's
+independent implementations with other functional forms (daemon/device/sim_truth_alt.h),
+where no candidate is exactly right and the base model is slightly wrong everywhere."""
 import sys
 
 sys.dont_write_bytecode = True
@@ -66,9 +72,24 @@ def record_scenes(tc, d, n, frames, label=""):
     return ids
 
 
-def sim_args(hidden=None, params=None):
+# Hidden effects of the alt truth (its own forms; names are the library ids they stand for),
+# and the verdicts that count as right for each: the alt grazing effect bundles dropout with
+# angle-dependent noise, which the library splits into grazing_dropout and incidence_angle.
+ALT_HIDDEN = {
+    "low_albedo_dropout": {"low_albedo_dropout"},
+    "grazing_dropout": {"grazing_dropout", "incidence_angle"},
+    "edge_flying_pixels": {"edge_flying_pixels"},
+    "range_limit": {"range_limit"},
+    "specular_dropout": {"specular_dropout"},
+    "textureless_dropout": {"textureless_dropout"},
+}
+
+
+def sim_args(hidden=None, params=None, truth="library"):
     effects = "default" + ("," + hidden if hidden else "")
     args = ["--sim-scene-per-recording", "--sim-effects", effects]
+    if truth == "alt":
+        return args + ["--sim-truth", "alt"]
     if params:
         args += ["--sim-effect-params", params_arg(params)]
     return args
@@ -98,3 +119,46 @@ def loop(tc, c, scenes, hidden=None, params=None, name="m", max_pixels=8000, sam
     cmp = run_job(tc, c, "model.compare", {"name": truth, "scenes": val, "samples": samples, "gt": gt})
     out["true"] = cmp["scores"]["score"]
     return out
+
+
+def improve(tc, c, scenes, name="m", max_rounds=3, max_pixels=8000, samples=8, gt="proxy"):
+    """The loop as a user runs it (rsdctl model improve does the same through rsdctl): fit the
+    default model, then diagnose -> add the verdict -> refit on the same split until the
+    verdict is none, a round does not lower the held-out score, or max_rounds. Returns
+    {"rounds": [{"verdict", "gain", "gain_lo", "before", "after", "parts"}], "stopped",
+    "scores": [score after the first fit, after each round], "first_fit", "diagnoses"}."""
+    c.call("model.create", {"name": name})
+    fit = run_job(tc, c, "model.fit", {"name": name, "scenes": scenes, "max_pixels": max_pixels,
+                                       "samples": samples, "gt": gt})
+    val = fit["fit"]["val_scenes"]
+    out = {"rounds": [], "scores": [fit["scores"]["score"]], "first_fit": fit, "diagnoses": [], "val": val,
+           "parts": [parts_of(fit["scores"])], "stopped": "max_rounds"}
+    for _ in range(max_rounds):
+        diag = run_job(tc, c, "model.diagnose", {"name": name, "max_pixels": max_pixels, "gt": gt})
+        out["diagnoses"].append(diag)
+        verdict = diag["verdict"]
+        if not verdict:
+            out["stopped"] = "none"
+            break
+        top = next(x for x in diag["candidates"] if x["effect"] == verdict)
+        c.call("model.add_effect", {"name": name, "effect": verdict})
+        fit = run_job(tc, c, "model.fit", {"name": name, "scenes": scenes, "val_scenes": val,
+                                           "max_pixels": max_pixels, "samples": samples, "gt": gt})
+        before, after = out["scores"][-1], fit["scores"]["score"]
+        out["rounds"].append({"verdict": verdict, "gain": top.get("gain"), "gain_lo": top.get("gain_lo"),
+                              "before": before, "after": after, "parts": parts_of(fit["scores"])})
+        out["scores"].append(after)
+        out["parts"].append(parts_of(fit["scores"]))
+        if not after < before:
+            out["stopped"] = "no_improvement"
+            break
+    return out
+
+
+def parts_of(scores):
+    return {k: scores.get(k) for k in ("score", "score_dropout", "score_noise", "score_static", "crps_m")}
+
+
+def top_candidates(diag, n=3):
+    return [(x["effect"], round(x.get("gain") or 0, 5), round(x.get("gain_lo") or 0, 5), x["significant"],
+             x.get("reason")) for x in diag["candidates"][:n]]

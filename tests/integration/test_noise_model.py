@@ -89,9 +89,15 @@ class NoiseModel(rsdtest.RsdTestCase):
         s = {p["name"]: p for p in fit["params"]}
         self.assertLess(s["axial_noise.s"]["ci_hi"] - s["axial_noise.s"]["ci_lo"], 0.2 * s["axial_noise.s"]["value"])
         sc = fit["scores"]
-        for k in ("score", "logloss", "brier", "ece", "nll", "z_mean", "z_std", "median_abs_log_sigma_ratio"):
+        for k in ("score", "score_dropout", "score_noise", "score_static", "crps_m", "logloss", "brier", "ece",
+                  "nll", "z_mean", "z_std", "median_abs_log_sigma_ratio"):
             self.assertIsInstance(sc[k], float, k)
-        self.assertGreater(sc["score"], 0)
+        # the score is the excess over what the data allow, its two parts add up to it; no
+        # model explains the frames better than they allow (the built-in simulator's noise is
+        # not the default model's, so something is left)
+        self.assertAlmostEqual(sc["score"], sc["score_dropout"] + sc["score_noise"], places=9)
+        self.assertGreater(sc["score"], 0.01, sc)
+        self.assertGreater(sc["crps_m"], 0)
 
         # the default split is deterministic: the same scenes give the same validation scenes
         fa = noiseloop.run_job(self, c, "model.fit", {"name": "m", "version": 1, "scenes": ids, "max_pixels": 2000,
@@ -99,7 +105,7 @@ class NoiseModel(rsdtest.RsdTestCase):
         fb = noiseloop.run_job(self, c, "model.fit", {"name": "m", "version": 1, "scenes": list(reversed(ids)),
                                                        "max_pixels": 2000, "samples": 4})
         self.assertEqual(fa["fit"]["val_scenes"], fb["fit"]["val_scenes"])
-        self.assertEqual(len(fa["fit"]["val_scenes"]), 1)
+        self.assertEqual(len(fa["fit"]["val_scenes"]), 2)   # half of 3, and at least 2
 
         got = c.call("model.get", {"name": "m", "version": 2})
         self.assertTrue(got["fitted"])

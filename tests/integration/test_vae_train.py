@@ -177,7 +177,7 @@ class VaeTrain(rsdtest.RsdTestCase):
         with open(report, encoding="utf-8") as f:
             html = f.read()
         self.assertIn("data:image/png;base64,", html)   # its error maps
-        self.assertIn("vae", html)
+        self.assertIn("<dt>Kind</dt><dd>vae <span", html)
         c.call("model.delete", {"name": "v"})
         self.assertEqual(rsdtest.db_query(d.db, "SELECT count(*) AS n FROM vae_weights"), [{"n": 0}])
 

@@ -6,6 +6,7 @@
 
 #include "common/util.h"
 #include "daemon/noise/compare.h"
+#include "daemon/noise/excess.h"
 #include "check.h"
 
 #define CHECK_NEAR(a, b, tol)                                                                   \
@@ -209,6 +210,33 @@ static void test_crps_closed_form(void) {
         rsd_cmp_samples_done(&s);
 }
 
+/* excess.h: model differences are NLL differences; the chance corrections match their
+ * expectation by simulation. */
+static void test_excess_parts(void) {
+        double d1 = rsd_excess_dropout(40, 7, 0.1) - rsd_excess_dropout(40, 7, 0.3);
+        double nll1 = -(7 * log(0.1) + 33 * log(0.9)), nll2 = -(7 * log(0.3) + 33 * log(0.7));
+        CHECK_NEAR(d1, nll1 - nll2, 1e-9);
+        double v1 = 4e-6, v2 = 9e-6, m2 = 29 * 5e-6;
+        double e1 = rsd_excess_noise(30, m2, v1, 1e-3), e2 = rsd_excess_noise(30, m2, v2, 1e-3);
+        CHECK_NEAR(e1 - e2, 14.5 * log(v1 / v2) + m2 / (2 * v1) - m2 / (2 * v2), 1e-9);
+        CHECK_NEAR(rsd_excess_dropout(40, 0, 1e-9), -rsd_excess_dropout_chance(40, 0), 1e-4); /* p clamped to 1e-6 */
+        /* mean dropout excess of the true p over Binomial draws ≈ 0 */
+        rsd_rng rng;
+        rsd_rng_seed(&rng, 77);
+        double sum = 0;
+        const int reps = 20000, n = 40;
+        for (int r = 0; r < reps; r++) {
+                int k = 0;
+                for (int j = 0; j < n; j++)
+                        k += rsd_rng_uniform(&rng) < 0.2;
+                sum += rsd_excess_dropout(n, k, 0.2);
+        }
+        printf("mean dropout excess of the true p = 0.2 over %d pixels of %d frames: %.4f nats\n", reps, n,
+               sum / reps);
+        CHECK_NEAR(sum / reps, 0, 0.05);
+        CHECK_NEAR(rsd_excess_noise_chance(1001), 0.5, 0.01);
+}
+
 static void test_perfect_vs_wrong(void) {
         rsd_cmp_params par;
         rsd_cmp_params_init(&par);
@@ -220,6 +248,16 @@ static void test_perfect_vs_wrong(void) {
         print_scores("wrong", &rw.all);
         print_scores("perf/samp", &rs.all);
         CHECK(rp.all.score < rw.all.score);
+        /* the headline excess (excess.h): ≈ 0 for the true law, clearly > 0 for the wrong one
+         * (σ twice too large and dropout wrong), parts adding up */
+        printf("excess: perfect %.5f (dropout %.5f noise %.5f static %.5f), wrong %.5f (%.5f %.5f %.5f)\n",
+               rp.all.excess, rp.all.excess_dropout, rp.all.excess_noise, rp.all.excess_static, rw.all.excess,
+               rw.all.excess_dropout, rw.all.excess_noise, rw.all.excess_static);
+        CHECK_NEAR(rp.all.excess, 0, 0.01);
+        CHECK_NEAR(rp.all.excess_static, 0, 0.02);
+        CHECK(rw.all.excess > 0.05);
+        CHECK(rw.all.excess_noise > 0.05 && rw.all.excess_dropout > 0);
+        CHECK_NEAR(rw.all.excess, rw.all.excess_dropout + rw.all.excess_noise, 1e-12);
         CHECK(rp.all.logloss < rw.all.logloss);
         CHECK(rp.all.nll < rw.all.nll);
         CHECK(rp.all.brier < rw.all.brier);
@@ -399,6 +437,7 @@ int main(void) {
         }
         test_hand();
         test_crps_closed_form();
+        test_excess_parts();
         test_perfect_vs_wrong();
         test_strata();
         free(feat.data);

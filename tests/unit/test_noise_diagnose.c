@@ -155,7 +155,7 @@ static const hidden cases[] = {
         { "range_limit", "range_limit.z50=3.5,range_limit.wz=0.4", "z", "z50,wz" },
         { "incidence_angle", "incidence_angle.kx=0.003", "theta_x", "kx" },
         { "edge_flying_pixels", "edge_flying_pixels.s0=3,edge_flying_pixels.w=1,"
-                                "edge_flying_pixels.eps_fly=0.15,edge_flying_pixels.sigma_l=0.5",
+                                "edge_flying_pixels.eps_fly=0.15",
           /* eps_fly moves the pixel mean more than its spread, and the fit scores only the
            * temporal channel (fit.h), so it is loosely identified: s0 is checked */
           "edge_offset", "s0" },
@@ -254,9 +254,9 @@ static void run_case(scene *sc, const hidden *h, double *seconds, summary *sum) 
                "sig", "fit s");
         for (int i = 0; i < res.n_candidates; i++) {
                 const rsd_diag_candidate *c = &res.candidates[i];
-                printf("    %-4d %-22s %10.5f %10.5f %10.5f %4s %6.2f%s\n", c->rank, c->effect, c->gain,
+                printf("    %-4d %-22s %10.5f %10.5f %10.5f %4s %6.2f%s%s%s\n", c->rank, c->effect, c->gain,
                        c->gain_se, c->gain_lo95, c->significant ? "yes" : "no", c->fit_seconds,
-                       c->rc ? " FAILED" : "");
+                       c->rc ? " FAILED" : "", c->reason ? " - " : "", c->reason ? c->reason : "");
         }
         CHECK_INT(res.n_candidates, 11); /* non-baseline effects not in the default model */
         *sum = (summary){ .truth = h->effect ? h->effect : "(default only)", .verdict = res.verdict_effect,
@@ -367,7 +367,7 @@ static void test_api(scene *sc) {
         bool is_val[2] = { false, true }, all_train[2] = { false, false };
         rsd_diag_options o;
         rsd_diag_options_init(&o);
-        CHECK(o.min_gain == 1e-3 && o.tile == 32 && o.n_boot == 200 && o.fit.max_sweeps == 100);
+        CHECK(o.min_gain == 2e-4 && o.min_rel_gain == 0.1 && o.tile == 32 && o.n_boot == 200 && o.fit.max_sweeps == 100);
         rsd_diag_result res;
         CHECK_INT(rsd_diagnose(base, &d, &o, &res), -EINVAL); /* no split */
         o.is_val = all_train;

@@ -259,10 +259,10 @@ static void test_split(void) {
                 rev[i] = ids[9 - i];
         bool a[10], b[10], c[10];
         CHECK_INT(rsd_fit_split(ids, 10, 0, NULL, 0, a), 0);
-        CHECK_INT(rsd_fit_split(ids, 10, 0.2, NULL, 0, b), 0);
-        CHECK_INT(rsd_fit_split(rev, 10, 0.2, NULL, 0, c), 0);
+        CHECK_INT(rsd_fit_split(ids, 10, 0.5, NULL, 0, b), 0); /* the default is half */
+        CHECK_INT(rsd_fit_split(rev, 10, 0.5, NULL, 0, c), 0);
         int nv = 0;
-        printf("split (20%%): validation =");
+        printf("split (50%%): validation =");
         for (int i = 0; i < 10; i++) {
                 nv += a[i];
                 CHECK(a[i] == b[i]);
@@ -271,7 +271,17 @@ static void test_split(void) {
                         printf(" %s", ids[i]);
         }
         printf("\n");
-        CHECK_INT(nv, 2); /* the rest (8) train: disjoint and covering by construction */
+        CHECK_INT(nv, 5); /* the rest (5) train: disjoint and covering by construction */
+        CHECK_INT(rsd_fit_split(ids, 10, 0.2, NULL, 0, a), 0);
+        nv = 0;
+        for (int i = 0; i < 10; i++)
+                nv += a[i];
+        CHECK_INT(nv, 2);
+        /* several held-out scenes: at least 2 from 3 scenes on, 1 of 2 */
+        CHECK_INT(rsd_fit_split(ids, 3, 0.2, NULL, 0, a), 0);
+        CHECK_INT(a[0] + a[1] + a[2], 2);
+        CHECK_INT(rsd_fit_split(ids, 2, 0, NULL, 0, a), 0);
+        CHECK_INT(a[0] + a[1], 1);
 
         const char *val[2] = { "scene-03", "scene-07" };
         CHECK_INT(rsd_fit_split(ids, 10, 0.2, val, 2, a), 0);
@@ -291,6 +301,94 @@ static void test_split(void) {
         CHECK_INT(a[0] + a[1] + a[2], 2);
 }
 
+/* The band split (fit.h LIKELIHOOD): the statistics count flips to another surface as
+ * outliers and keep the inliers' spread apart (merge included); the prediction's q and v_in
+ * follow the mixture; and under the split likelihood a rare flip to a far surface is cheap
+ * for the mixture that predicts it, where the moment-matched Gaussian of the same mean and
+ * variance is not what the fit sees. */
+static void test_band(void) {
+        const int w = 4, h = 1, n = 40;
+        float ref[4] = { 2.0f, 2.0f, 2.0f, 0.0f };
+        double fB = 20.0; /* d = 10 px at 2 m */
+        rsd_stats_acc a, b, all;
+        CHECK_INT(rsd_stats_acc_init(&a, w, h, 1e-3), 0);
+        CHECK_INT(rsd_stats_acc_init(&b, w, h, 1e-3), 0);
+        CHECK_INT(rsd_stats_acc_init(&all, w, h, 1e-3), 0);
+        CHECK_INT(rsd_stats_acc_set_reference(&a, ref, fB, 1.0), 0);
+        CHECK_INT(rsd_stats_acc_set_reference(&b, ref, fB, 1.0), 0);
+        CHECK_INT(rsd_stats_acc_set_reference(&all, ref, fB, 1.0), 0);
+        CHECK_INT(rsd_stats_acc_set_reference(&all, ref, fB, 1.0), -EINVAL); /* once */
+        for (int t = 0; t < n; t++) {
+                /* pixel 0: 2.000 ± 2 mm; pixel 1: every 5th frame reads the wall at 3 m (d 6.7,
+                 * 3.3 px off); pixel 2: a reading 1.9 m (d 10.5, inside the band); pixel 3: no
+                 * reference, everything is an inlier */
+                uint16_t f[4] = { (uint16_t)(1998 + (t % 5)), (uint16_t)(t % 5 == 0 ? 3000 : 2000 + (t % 3)),
+                                  (uint16_t)(t % 2 ? 1900 : 2000), (uint16_t)(t % 5 == 0 ? 3000 : 2000) };
+                CHECK_INT(rsd_stats_acc_add(t < n / 2 ? &a : &b, f), 0);
+                CHECK_INT(rsd_stats_acc_add(&all, f), 0);
+        }
+        CHECK_INT(rsd_stats_acc_merge(&a, &b), 0);
+        rsd_stats sa, sall;
+        CHECK_INT(rsd_stats_finish(&a, ref, NULL, &sa), 0);
+        CHECK_INT(rsd_stats_finish(&all, ref, NULL, &sall), 0);
+        CHECK_INT(sall.n_outlier[0], 0);
+        CHECK_INT(sall.n_outlier[1], n / 5);
+        CHECK_INT(sall.n_outlier[2], 0);
+        CHECK_INT(sall.n_outlier[3], 0);
+        CHECK(sall.m2_in[1] < 1e-4 && sall.m2_in[1] > 0);           /* ±1 mm, the flips apart */
+        CHECK(sall.std_m[1] > 0.3);                                 /* all samples: 1 m flips */
+        for (int i = 0; i < 4; i++) {
+                CHECK_INT(sa.n_outlier[i], sall.n_outlier[i]);
+                CHECK(fabs(sa.m2_in[i] - sall.m2_in[i]) < 1e-12);
+        }
+        printf("band: pixel 1 outliers %d of %d, inlier M2 %.3g m², all-sample std %.3f m\n", sall.n_outlier[1], n,
+               sall.m2_in[1], sall.std_m[1]);
+        rsd_stats_free(&sa);
+        rsd_stats_free(&sall);
+        rsd_stats_acc_done(&a);
+        rsd_stats_acc_done(&b);
+        rsd_stats_acc_done(&all);
+
+        /* the prediction's split: a Gaussian well inside the band, and a 20% flip to 3 m */
+        rsd_noise_camera cam;
+        CHECK_INT(rsd_noise_camera_nominal(RSD_NOISE_D435, 424, 240, &cam), 0);
+        rsd_pixel_features pf;
+        rsd_pixel_features_init(&pf, 2.0, 100, 100);
+        rsd_effect_ctx c = { .cam = &cam, .f = &pf, .z = 2.0, .fB = cam.fx * cam.baseline_m };
+        c.d = c.fB / c.z;
+        rsd_pixel_pred pr;
+        rsd_pixel_pred_init(&pr);
+        rsd_pred_add_var_d(&pr, 0.1 * 0.1);
+        rsd_pixel_pred_finish(&pr, &c);
+        double q, v;
+        CHECK_INT(rsd_pixel_pred_band(&pr, &c, 1.0, &q, &v), 0);
+        printf("band: Gaussian σ_d 0.1 px: q %.3g, σ_in %.4g m vs σ_z %.4g m\n", q, sqrt(v), pr.sigma_z);
+        CHECK(q < 1e-6);
+        CHECK(fabs(sqrt(v) / pr.sigma_z - 1) < 0.01);
+        rsd_pixel_pred mix;
+        rsd_pixel_pred_init(&mix);
+        rsd_pred_add_var_d(&mix, 0.1 * 0.1);
+        mix.w_alt = 0.2;
+        mix.d_alt = c.fB / 3.0;
+        rsd_pixel_pred_finish(&mix, &c);
+        CHECK_INT(rsd_pixel_pred_band(&mix, &c, 1.0, &q, &v), 0);
+        printf("band: 20%% flips to 3 m: q %.4f, σ_in %.4g m, moment-matched std %.3f m\n", q, sqrt(v), mix.std_z);
+        CHECK(fabs(q - 0.2) < 1e-3);
+        CHECK(fabs(sqrt(v) / pr.sigma_z - 1) < 0.01);
+        CHECK(mix.std_z > 0.3);
+        /* the pixel of the statistics above, scored both ways: the mixture is the better law */
+        rsd_fit_scene sc = { .cam = cam, .band_px = 1.0 };
+        rsd_fit_pixel x = { .f = pf, .n = n, .k = 0, .n_out = n / 5, .m2_in = 32 * 1e-6, .m2 = 32 * 1e-6 + 8 * 0.8 };
+        double dr, de_mix, de_gauss;
+        rsd_fit_pixel_nll(&mix, &x, &sc, &dr, &de_mix);
+        rsd_fit_pixel_nll(&pr, &x, &sc, &dr, &de_gauss);
+        printf("band: depth NLL of the flipping pixel: mixture %.1f nats, Gaussian %.1f nats\n", de_mix, de_gauss);
+        CHECK(de_mix < de_gauss - 50);
+        sc.band_px = 0; /* without the split: the moment-matched variance */
+        rsd_fit_pixel_nll(&mix, &x, &sc, &dr, &de_mix);
+        CHECK(isfinite(de_mix));
+}
+
 int main(void) {
         static scene s;
         int r = scene_init(&s);
@@ -300,6 +398,7 @@ int main(void) {
         test_recovery(&s);
         test_subsample(&s);
         test_split();
+        test_band();
         rsd_stats_free(&s.st);
         rsd_features_free(&s.feat);
         return check_report("test_noise_fit");

@@ -78,7 +78,13 @@ static void test_escape(void) {
 static cJSON *scores(double score, double nll_joint, double logloss, double ece, double obs_d, double pred_d,
                      double z_std, double frames) {
         cJSON *s = cJSON_CreateObject();
+        /* the excess NLL (nats per pixel-frame) = dropout + noise parts; static apart; the CRPS
+         * (metres) is given the same number so that "12.3 mm" shows it */
         cJSON_AddNumberToObject(s, "score", score);
+        cJSON_AddNumberToObject(s, "score_dropout", score * 0.6);
+        cJSON_AddNumberToObject(s, "score_noise", score * 0.4);
+        cJSON_AddNumberToObject(s, "score_static", 0.0021);
+        cJSON_AddNumberToObject(s, "crps_m", score);
         cJSON_AddNumberToObject(s, "logloss", logloss);
         cJSON_AddNumberToObject(s, "brier", logloss * 0.31);
         cJSON_AddNumberToObject(s, "brier_reliability", ece * 0.02);
@@ -273,9 +279,9 @@ static cJSON *sample_doc(void) {
         } hist[] = {
                 { "create", E2, 2, false, NAN },
                 { "fit", E2, 2, true, 0.0211 },
-                { "add_effect invalid_band", E3, 3, false, NAN },
+                { "add-effect invalid_band", E3, 3, false, NAN },
                 { "fit", E3, 3, true, 0.0158 },
-                { "add_effect edge_dropout + fit", E5, 4, true, 0.0131 },
+                { "add-effect edge_dropout", E5, 4, false, NAN },
                 { "fit", E5, 4, true, 0.0123 },
         };
         for (int i = 0; i < 6; i++) {
@@ -283,6 +289,12 @@ static cJSON *sample_doc(void) {
                 char created[32];
                 snprintf(created, sizeof created, "2026-12-%02dT10:%02d:00Z", 6 + i, 5 * i);
                 cJSON_AddNumberToObject(v, "version", i + 1);
+                if (i > 0)
+                        cJSON_AddNumberToObject(v, "parent", i);
+                else
+                        cJSON_AddNullToObject(v, "parent");
+                if (hist[i].fitted)
+                        cJSON_AddItemToArray(cJSON_AddArrayToObject(v, "val_scenes"), cJSON_CreateNumber(3));
                 cJSON_AddStringToObject(v, "change", hist[i].change);
                 cJSON_AddItemToObject(v, "effects", effects(hist[i].eff, hist[i].n_eff));
                 cJSON_AddBoolToObject(v, "fitted", hist[i].fitted);
@@ -292,7 +304,7 @@ static cJSON *sample_doc(void) {
                                                                   0.058, 1.06, 1.6e7));
                 else
                         cJSON_AddNullToObject(v, "scores");
-                cJSON_AddStringToObject(v, "created", created);
+                cJSON_AddStringToObject(v, "created_at", created);
                 cJSON_AddItemToArray(vs, v);
         }
 
@@ -487,6 +499,12 @@ static char *section(const char *html, const char *id) {
         return b ? strndup(a, (size_t)(b - a)) : NULL;
 }
 
+/* The rounds table: from <div id="rounds"> to the end of the history section it closes. */
+static char *rounds_of(const char *html) {
+        const char *a = strstr(html, "<div id=\"rounds\">"), *b = a ? strstr(a, "</section>") : NULL;
+        return b ? strndup(a, (size_t)(b - a)) : NULL;
+}
+
 static int well_formed_failures;
 
 /* Structure and no leaked non-numbers; what says which document. */
@@ -556,7 +574,24 @@ static void test_sample(const rsd_report_image *im) {
         CHECK(strstr(html, "width=\"128\" height=\"72\""));
         CHECK(strstr(html, "stroke=\"#d62728\""));
         CHECK(strstr(html, "<title>Noise model desk-d435 v6"));
-        CHECK(strstr(html, "12.3 mm"));                 /* CRPS as mm */
+        CHECK(strstr(html, "<span class=\"headline\">0.01230</span> nats per pixel-frame"));  /* the score */
+        CHECK(strstr(html, "= dropout 0.007380 + noise 0.004920 <span class=\"muted\">(static offset 0.002100"));
+        CHECK(strstr(html, "12.3 mm"));                 /* CRPS as mm, beside it */
+        CHECK(strstr(html, ">score, nats per pixel-frame</text>"));                            /* the chart's axis */
+        CHECK(strstr(html, "2026-12-11 10:25:00 UTC")); /* a version's created_at */
+        /* the rounds of the loop, from the history: v2 -> v4 (invalid_band), v4 -> v6 (edge_dropout) */
+        char *rounds = rounds_of(html);
+        CHECK(rounds);
+        if (rounds) {
+                CHECK(strstr(rounds, "Rounds of the loop"));
+                CHECK_INT(count(rounds, "<tr><td>"), 2);
+                const char *r1 = strstr(rounds, "<b>invalid_band</b>"), *r2 = strstr(rounds, "<b>edge_dropout</b>");
+                CHECK(r1 && r2 && r1 < r2);
+                CHECK(strstr(rounds, "v2 \u2192 v4</td><td>0.02110</td><td><b>0.01580</b></td><td>-0.00530 (-25.1%)"));
+                CHECK(strstr(rounds, "v4 \u2192 v6</td><td>0.01580</td><td><b>0.01230</b></td><td>-0.00350 (-22.2%)"));
+                CHECK(!strstr(rounds, "did not lower"));
+        }
+        free(rounds);
         CHECK(strstr(html, "0.420 mm"));                /* a parameter in m as mm */
         CHECK(strstr(html, "71.5\u00b0"));              /* degrees, no trailing zeros */
         CHECK(strstr(html, "at a bound"));
@@ -626,9 +661,10 @@ static void test_missing(const rsd_report_image *im) {
                 CHECK(s && !strstr(s, "not computed yet") && strstr(s, "axial_noise.s"));
                 free(s);
                 s = section(html, "history");
-                CHECK(s && !strstr(s, "not computed yet") && count(s, "<circle") == 4);
+                CHECK(s && !strstr(s, "not computed yet") && count(s, "<circle") == 3);
                 free(s);
-                CHECK(strstr(html, "12.3 mm"));         /* the score stored with the model */
+                CHECK(strstr(html, "0.01230</span>"));  /* the score stored with the model */
+                CHECK(strstr(html, "12.3 mm"));
                 CHECK_INT(count(html, "data:image"), 0);
         }
         free(html);
@@ -644,6 +680,68 @@ static void test_missing(const rsd_report_image *im) {
                 CHECK(strstr(html, "No version has a held-out score"));
                 CHECK(strstr(html, "not fitted yet"));
         }
+        free(html);
+        cJSON_Delete(doc);
+}
+
+/* The rounds of the loop when one did not help: it was removed again and refitted (what
+ * rsdctl model improve does), and one measured on other held-out scenes. */
+static void add_version(cJSON *vs, int version, int parent, const char *change, double score, int val) {
+        static const char *const E[] = { "axial_noise", "random_dropout", "invalid_band", "edge_dropout" };
+        cJSON *v = cJSON_CreateObject();
+        cJSON_AddNumberToObject(v, "version", version);
+        cJSON_AddNumberToObject(v, "parent", parent);
+        cJSON_AddStringToObject(v, "change", change);
+        cJSON_AddItemToObject(v, "effects", effects(E, 4));
+        cJSON_AddBoolToObject(v, "fitted", isfinite(score));
+        if (isfinite(score)) {
+                cJSON_AddItemToObject(v, "scores", scores(score, 0.87, 0.121, 0.004, 0.061, 0.058, 1.06, 1.6e7));
+                cJSON_AddItemToArray(cJSON_AddArrayToObject(v, "val_scenes"), cJSON_CreateNumber(val));
+        } else
+                cJSON_AddNullToObject(v, "scores");
+        cJSON_AddItemToArray(vs, v);
+}
+
+static void test_rounds(void) {
+        cJSON *doc = sample_doc();
+        cJSON *vs = cJSON_GetObjectItem(cJSON_GetObjectItem(doc, "history"), "versions");
+        add_version(vs, 7, 6, "add-effect range_limit", NAN, 0);
+        add_version(vs, 8, 7, "fit", 0.0125, 3);
+        add_version(vs, 9, 8, "remove-effect range_limit", NAN, 0);
+        add_version(vs, 10, 9, "fit", 0.01231, 3);
+        add_version(vs, 11, 10, "add-effect specular_dropout", NAN, 0);
+        add_version(vs, 12, 11, "fit", 0.0119, 4);
+        add_version(vs, 13, 12, "add-effect textureless_dropout", NAN, 0);
+        int r;
+        char *html = render(doc, NULL, 0, &r);
+        CHECK_INT(r, 0);
+        char *rounds = html ? rounds_of(html) : NULL;
+        CHECK(rounds);
+        if (rounds) {
+                CHECK_INT(count(rounds, "<tr><td>"), 4);
+                CHECK_INT(count(rounds, "<tr class=\"hot\"><td>"), 1);
+                const char *bad = strstr(rounds, "<b>range_limit</b>");
+                CHECK(bad && strstr(bad, "v6 \u2192 v8</td><td>0.01230</td><td><b>0.01250</b></td><td>+0.000200 (+1.63%)"));
+                CHECK(bad && strstr(bad, "did not lower the score; removed again"));
+                const char *other = strstr(rounds, "<b>specular_dropout</b>");
+                CHECK(other && strstr(other, "v10 \u2192 v12") && strstr(other, "other held-out scenes: not comparable"));
+                const char *open = strstr(rounds, "<b>textureless_dropout</b>");
+                CHECK(open && strstr(open, "not fitted yet"));
+        }
+        free(rounds);
+        free(html);
+
+        /* no round yet: a note */
+        cJSON *h = cJSON_GetObjectItem(doc, "history");
+        cJSON *only = cJSON_CreateArray();
+        cJSON_AddItemToArray(only, cJSON_Duplicate(cJSON_GetArrayItem(vs, 0), 1));
+        cJSON_AddItemToArray(only, cJSON_Duplicate(cJSON_GetArrayItem(vs, 1), 1));
+        cJSON_ReplaceItemInObject(h, "versions", only);
+        html = render(doc, NULL, 0, &r);
+        CHECK_INT(r, 0);
+        rounds = html ? rounds_of(html) : NULL;
+        CHECK(rounds && strstr(rounds, "No effect has been added to this model yet"));
+        free(rounds);
         free(html);
         cJSON_Delete(doc);
 }
@@ -782,6 +880,7 @@ int main(int argc, char **argv) {
         test_escape();
         test_sample(im);
         test_missing(im);
+        test_rounds();
         test_escaping_in_page();
         test_errors(im);
         test_mutations(im);
