@@ -566,14 +566,17 @@ static int run_candidate(const rsd_noise_model *base, const rsd_fit_data *d, con
         c->gain = diff_total / w->frames;
         bootstrap(w, o->n_boot, o->seed, &c->gain_se, &c->gain_lo95);
         scene_gains(w, c);
-        /* pressed against a bound: a free parameter of its own at a bound other than 0 (a
-         * zero bound switches a part of the effect off, which is a fitted value like any)
+        /* pressed against a bound: a free parameter of its own at a bound other than the edge
+         * of its quantity's domain (0, or 1 for a share or intensity in [0, 1]: a zero bound
+         * switches a part of the effect off, a bound at 1 makes it act everywhere, fitted
+         * values like any)
          * that the data determine (its interval spans less than half the range: a direction
          * the likelihood hardly sees, such as one of two widths that only act together, sits
          * wherever the optimizer left it) */
         for (int j = rsd_noise_model_n_params(base); j < c->n_params; j++) {
                 const rsd_fit_param *q = &c->params[j];
-                if (!q->fixed && q->at_bound && q->value != 0 && q->ci_hi - q->ci_lo < 0.5 * (q->hi - q->lo))
+                bool domain_edge = q->value == 0 || (q->value == 1 && q->hi == 1 && q->lo >= 0);
+                if (!q->fixed && q->at_bound && !domain_edge && q->ci_hi - q->ci_lo < 0.5 * (q->hi - q->lo))
                         c->at_bound = true;
         }
         judge(o, w, c);
@@ -855,7 +858,10 @@ static int list_candidates(const rsd_noise_model *base, const rsd_diag_options *
                         }
                 } else {
                         e = rsd_effect_at(i);
-                        if (e->baseline)
+                        /* a static bias alone is not seen by the temporal likelihood: what
+                         * such a candidate gains, it gains through σ's dependence on depth,
+                         * standing in for a misfit of the noise (diagnose.h) */
+                        if (e->baseline || (e->channels & ~(unsigned)RSD_CHANNEL_BIAS) == 0)
                                 continue;
                 }
                 bool dup = rsd_noise_model_has_effect(base, e->id);

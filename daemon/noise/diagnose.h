@@ -33,12 +33,14 @@
  *      the one where it gains most (gain_without_best) must be > 0: an effect whose gain comes
  *      from one scene is a property of that scene;
  *   4. sensible: none of the candidate's own free parameters may sit at a bound of its range
- *      other than 0 when the data determine it (its 95% interval spans less than half the
- *      range) (at_bound). The library's ranges are the physically plausible ones, so a fit
- *      pressed against such a bound is stretching the effect's shape to describe something
- *      else; a bound at 0 switches a part of an effect off (no extra width, no in-between
- *      values), which is a fitted value like any other; and a parameter the likelihood hardly
- *      sees (one of two widths that only act together) sits wherever the optimizer left it.
+ *      other than the edge of its quantity's domain when the data determine it (its 95%
+ *      interval spans less than half the range) (at_bound). The library's ranges are the
+ *      physically plausible ones, so a fit pressed against such a bound is stretching the
+ *      effect's shape to describe something else; the domain's edges are values like any
+ *      other: 0 switches a part of an effect off (no extra width, no in-between values), 1 for
+ *      a share or an intensity in [0, 1] makes a part act everywhere; and a parameter the
+ *      likelihood hardly sees (one of two widths that only act together) sits wherever the
+ *      optimizer left it.
  * The held-out split itself should hold several scenes (model fit's default split holds half,
  * at least 2 when there are 3 or more). Candidates are ranked by gain, descending (failed fits
  * last); the verdict is the best-ranked candidate that passes all four (each failing one says
@@ -96,7 +98,11 @@ typedef struct rsd_diag_options {
                                          * with at least one scene on each side */
         const char *const *candidates;  /* effect ids to try; NULL: every library effect not
                                          * in the base model, baselines (rsd_effect_desc.baseline)
-                                         * excluded. Ids already in the base model are skipped;
+                                         * and static-bias-only effects (channels BIAS alone:
+                                         * subpixel_ripple, calibration_warp, which the
+                                         * temporal likelihood cannot see; what they gain, they
+                                         * gain through σ's dependence on depth, standing in for
+                                         * a misfit of the noise) excluded. Ids already in the base model are skipped;
                                          * an empty list (n_candidates 0) fits nothing and only
                                          * reports the base model's structure. */
         int n_candidates;

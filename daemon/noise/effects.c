@@ -239,7 +239,8 @@ static void occ_predict(const rsd_effect_ctx *c, const double *q, rsd_pixel_pred
                 rsd_pred_add_dropout(io, q[0]);
 }
 
-/* low_albedo_dropout: p = σ(b·ln(I/I₅₀)); noise: the axial SNR factor (I/I_ref)^−½ written as
+/* low_albedo_dropout: p = σ(b·ln(I/I₅₀)) with I the albedo (IR, else luma) times (1 m/z)^kz;
+ * noise: the axial SNR factor (I/I_ref)^−½ written as
  * an added variance s_a²·(I_ref/I − 1) for I < I_ref, so that with s_a = s it reproduces the
  * multiplicative form on top of axial_noise and still composes by adding variances. */
 static const rsd_effect_param albedo_params[] = {
@@ -248,9 +249,13 @@ static const rsd_effect_param albedo_params[] = {
         PARAM("b", "1", "logistic slope in ln I (low_albedo_dropout [start])", -2.0, -10.0, -0.2),
         PARAM("s", "px", "disparity noise scale of the SNR term (= axial s [start])", 0.08, 0.0, 0.5),
         PARAM("i_ref", "1", "intensity above which the SNR term vanishes [start]", 0.5, 0.01, 1.0),
+        PARAM("kz", "1", "range exponent of the return, I·(1 m/z)^kz: the projector's irradiance falls "
+              "as 1/z² (2 for a point source [der]); 0 by default, the albedo alone", 0.0, 0.0, 4.0),
 };
 static void albedo_predict(const rsd_effect_ctx *c, const double *q, rsd_pixel_pred *io) {
         double I = intensity(c->f);
+        if (q[4] != 0)
+                I *= pow(c->z, -q[4]);
         if (!(I > 1e-6))
                 I = 1e-6;
         rsd_pred_add_dropout(io, logistic(q[1] * log(I / q[0])));

@@ -52,30 +52,27 @@ test('test_report_render', python,
   workdir : meson.current_source_dir())
 
 # Hidden effect, one test per effect the simulator can produce (tests/integration/noiseloop.py
-# HIDDEN) plus the control "none". They may run side by side: each has its own daemon.
-foreach effect : ['low_albedo_dropout', 'grazing_dropout', 'specular_dropout', 'textureless_dropout',
-                  'range_limit', 'incidence_angle', 'edge_flying_pixels', 'none']
-  test('hidden_' + effect, python,
-    args : [files('test_hidden_effects.py'), '--truth', 'library', effect],
-    suite : 'integration',
-    timeout : 400,
-    env : integration_env,
-    depends : [rsdd, rsdctl],
-    workdir : meson.current_source_dir())
-endforeach
-
-# The same loop on misspecified truth: the simulator's independent implementations of the
-# hidden effects (rsdd --sim-truth alt, daemon/device/sim_truth_alt.h), whose functional forms
-# are not the library's. Not listed: specular_dropout, whose alt form (glossy surfaces facing
+# HIDDEN) plus the control "none", with the library's own truth (hidden_*); and the same loop on
+# misspecified truth (alt_hidden_*): the simulator's independent implementations of the hidden
+# effects (rsdd --sim-truth alt, daemon/device/sim_truth_alt.h), whose functional forms are not
+# the library's. Not in the alt list: specular_dropout, whose alt form (glossy surfaces facing
 # the projector) leaves no trace in the colour-only features the library's specular effect
-# reads; the loop finds nothing there (see the README's "What is not yet done").
-foreach effect : ['low_albedo_dropout', 'grazing_dropout', 'textureless_dropout', 'range_limit',
-                  'edge_flying_pixels', 'none']
-  test('alt_hidden_' + effect, python,
-    args : [files('test_hidden_effects.py'), '--truth', 'alt', effect],
-    suite : 'integration',
-    timeout : 400,
-    env : integration_env,
-    depends : [rsdd, rsdctl],
-    workdir : meson.current_source_dir())
+# reads; the loop finds nothing there (README, "Not yet"). They may run side by side: each has
+# its own daemon.
+hidden_sweeps = [
+  ['library', 'hidden_', ['low_albedo_dropout', 'grazing_dropout', 'specular_dropout', 'textureless_dropout',
+                          'range_limit', 'incidence_angle', 'edge_flying_pixels', 'none']],
+  ['alt', 'alt_hidden_', ['low_albedo_dropout', 'grazing_dropout', 'textureless_dropout', 'range_limit',
+                          'edge_flying_pixels', 'none']],
+]
+foreach sweep : hidden_sweeps
+  foreach effect : sweep[2]
+    test(sweep[1] + effect, python,
+      args : [files('test_hidden_effects.py'), '--truth', sweep[0], effect],
+      suite : 'integration',
+      timeout : 400,
+      env : integration_env,
+      depends : [rsdd, rsdctl],
+      workdir : meson.current_source_dir())
+  endforeach
 endforeach

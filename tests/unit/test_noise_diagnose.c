@@ -258,7 +258,7 @@ static void run_case(scene *sc, const hidden *h, double *seconds, summary *sum) 
                        c->gain_se, c->gain_lo95, c->significant ? "yes" : "no", c->fit_seconds,
                        c->rc ? " FAILED" : "", c->reason ? " - " : "", c->reason ? c->reason : "");
         }
-        CHECK_INT(res.n_candidates, 11); /* non-baseline effects not in the default model */
+        CHECK_INT(res.n_candidates, 9); /* non-baseline, not bias-only effects not in the default model */
         *sum = (summary){ .truth = h->effect ? h->effect : "(default only)", .verdict = res.verdict_effect,
                           .gain = res.candidates[0].gain, .se = res.candidates[0].gain_se,
                           .lo95 = res.candidates[0].gain_lo95 };
