@@ -10,7 +10,7 @@ typedef struct pool_bin {
         double lo, hi;
         double pixels, frames, valid;
         double obs_drop, pred_drop, obs_var, pred_var, z_mean, z_sq, lsr, lsr_px;
-        double logloss, nll, score, excess;
+        double logloss, nll, crps, excess;
         double share, share_dropout, share_noise;
 } pool_bin;
 
@@ -25,7 +25,7 @@ typedef struct pool_table {
 struct rsd_scores_pool {
         int n_scenes;
         double pixels, frames, valid, crps_frames, total_loss;
-        double logloss, brier, brier_rel, score, excess, ex_drop, ex_noise, ex_static, nll, nll_joint, z_mean, z_sq, mlsr, obs_drop, pred_drop;
+        double logloss, brier, brier_rel, crps, excess, ex_drop, ex_noise, ex_static, nll, nll_joint, z_mean, z_sq, mlsr, obs_drop, pred_drop;
         int n_calib;
         pool_bin *calib;
         int n_tables;
@@ -75,7 +75,7 @@ int rsd_scores_pool_add(rsd_scores_pool *p, const rsd_cmp_result *r) {
         p->n_scenes++;
         double F = s->frames, V = s->valid;
         /* the scene's total loss weights its bins' shares */
-        double T = isfinite(s->score) ? s->score * s->crps_frames : fin(s->logloss) * F;
+        double T = isfinite(s->crps) ? s->crps * s->crps_frames : fin(s->logloss) * F;
         p->pixels += (double)s->pixels;
         p->frames += F;
         p->valid += V;
@@ -84,7 +84,7 @@ int rsd_scores_pool_add(rsd_scores_pool *p, const rsd_cmp_result *r) {
         p->logloss += fin(s->logloss) * F;
         p->brier += fin(s->brier) * F;
         p->brier_rel += fin(s->brier_reliability) * F;
-        p->score += fin(s->score) * s->crps_frames;
+        p->crps += fin(s->crps) * s->crps_frames;
         p->excess += fin(s->excess) * F;
         p->ex_drop += fin(s->excess_dropout) * F;
         p->ex_noise += fin(s->excess_noise) * F;
@@ -132,7 +132,7 @@ int rsd_scores_pool_add(rsd_scores_pool *p, const rsd_cmp_result *r) {
                         }
                         y->logloss += fin(x->logloss) * x->frames;
                         y->nll += fin(x->nll) * x->valid;
-                        y->score += fin(x->score) * x->frames;
+                        y->crps += fin(x->crps) * x->frames;
                         y->excess += fin(x->excess) * x->frames;
                         y->share += fin(x->share) * T;
                         y->share_dropout += fin(x->share_dropout) * T;
@@ -165,7 +165,7 @@ cJSON *rsd_scores_pool_scores_json(const rsd_scores_pool *p) {
         num(o, "score_dropout", ratio(p->ex_drop, p->frames));
         num(o, "score_noise", ratio(p->ex_noise, p->frames));
         num(o, "score_static", ratio(p->ex_static, p->frames));
-        num(o, "crps_m", ratio(p->score, p->crps_frames));
+        num(o, "crps_m", ratio(p->crps, p->crps_frames));
         num(o, "logloss", ratio(p->logloss, p->frames));
         num(o, "brier", ratio(p->brier, p->frames));
         num(o, "brier_reliability", ratio(p->brier_rel, p->frames));
@@ -189,7 +189,7 @@ cJSON *rsd_cmp_scores_json(const rsd_cmp_scores *s) {
         num(o, "score_dropout", s->excess_dropout);
         num(o, "score_noise", s->excess_noise);
         num(o, "score_static", s->excess_static);
-        num(o, "crps_m", s->score);
+        num(o, "crps_m", s->crps);
         num(o, "logloss", s->logloss);
         num(o, "logloss_const", s->logloss_const);
         num(o, "brier", s->brier);
@@ -203,8 +203,8 @@ cJSON *rsd_cmp_scores_json(const rsd_cmp_scores *s) {
         num(o, "median_abs_log_sigma_ratio", s->median_abs_log_sigma_ratio);
         num(o, "obs_dropout", s->obs_dropout);
         num(o, "pred_dropout", s->pred_dropout);
-        num(o, "crps_dropout_frames_m", s->score_dropout_frames);
-        num(o, "crps_valid_frames_m", s->score_valid_frames);
+        num(o, "crps_dropout_frames_m", s->crps_dropout_frames);
+        num(o, "crps_valid_frames_m", s->crps_valid_frames);
         num(o, "frames", s->frames);
         num(o, "pixels", (double)s->pixels);
         return o;
@@ -253,8 +253,8 @@ cJSON *rsd_scores_pool_tables_json(const rsd_scores_pool *p) {
                         num(e, "log_sigma_ratio", ratio(y->lsr, y->lsr_px));
                         num(e, "logloss", ratio(y->logloss, y->frames));
                         num(e, "nll", ratio(y->nll, y->valid));
-                        num(e, "score", ratio(y->score, y->frames));
-                        num(e, "excess", ratio(y->excess, y->frames));
+                        num(e, "score", ratio(y->excess, y->frames));
+                        num(e, "crps_m", ratio(y->crps, y->frames));
                         num(e, "share", ratio(y->share, p->total_loss));
                         num(e, "share_dropout", ratio(y->share_dropout, p->total_loss));
                         num(e, "share_noise", ratio(y->share_noise, p->total_loss));

@@ -568,7 +568,7 @@ static void bin_out(const bin_acc *b, const bin_acc *tot, bool have_crps, rsd_cm
         o->log_sigma_ratio = ratio(b->lsr, b->lsr_n);
         o->logloss = ratio(b->ll, b->n);
         o->nll = ratio(b->nll, b->nvp);
-        o->score = have_crps ? ratio(b->crps, b->crps_n) : NAN;
+        o->crps = have_crps ? ratio(b->crps, b->crps_n) : NAN;
         o->excess = ratio(b->ex_drop + b->ex_noise, b->n);
         o->share_dropout = tot->ll != 0 ? b->ll / tot->ll : 0;
         o->share_noise = tot->nllx != 0 ? b->nllx / tot->nllx : 0;
@@ -770,9 +770,9 @@ int rsd_cmp_finish(const rsd_cmp_acc *a, const rsd_features *feat, rsd_cmp_resul
         s->excess = ratio(tot.ex_drop + tot.ex_noise, tot.n);
         s->crps_frames = tot.crps_n;
         double nd = crps_dn;
-        s->score = have_crps ? ratio(tot.crps, tot.crps_n) : NAN;
-        s->score_dropout_frames = have_crps ? ratio(crps_drop, nd) : NAN;
-        s->score_valid_frames = have_crps ? ratio(tot.crps - crps_drop, tot.crps_n - nd) : NAN;
+        s->crps = have_crps ? ratio(tot.crps, tot.crps_n) : NAN;
+        s->crps_dropout_frames = have_crps ? ratio(crps_drop, nd) : NAN;
+        s->crps_valid_frames = have_crps ? ratio(tot.crps - crps_drop, tot.crps_n - nd) : NAN;
 
         if (feat) {
                 bin_acc *ba = NULL;

@@ -22,7 +22,11 @@
  *     from moments); z-scores (x − μ)/σ_e with σ_e² = σ² + u²/12 (the measured values are
  *     rounded to u, the prediction is a continuous law); median over pixels with at least
  *     min_valid valid samples of |ln(σ_e/σ̂)|, σ̂ the measured sample std.
- *   - score: the CRPS of the per-pixel forecast with dropout as a point mass. DROPOUT ATOM:
+ *   - excess (the held-out score, daemon/noise/excess.h): the fit's likelihood over what the
+ *     data allow, nats per pixel-frame, with its dropout and noise parts and the static
+ *     offset apart; with rsd_cmp_acc_set_reference() and a prediction's q/v_in, the valid
+ *     depth is split by the band as in fit.h, so it is the fit's and the diagnosis's quantity.
+ *   - crps: the CRPS of the per-pixel forecast with dropout as a point mass. DROPOUT ATOM:
  *     an invalid return is the value 0, as in Z16 (depth space, metres) — the forecast is
  *     pδ₀ + (1−p)G. Alternatively (space = DISPARITY) values are mapped to d = fB/z px and
  *     invalid to d = 0, which weights near pixels instead of far ones. Computed from the
@@ -189,9 +193,9 @@ typedef struct rsd_cmp_scores {
         /* The held-out score: the excess of excess.h, nats per pixel-frame, and its parts;
          * excess = excess_dropout + excess_noise. excess_static is reported apart. */
         double excess, excess_dropout, excess_noise, excess_static;
-        double score;                   /* mean CRPS per pixel-frame (NaN: no samples) */
-        double score_dropout_frames;    /* mean CRPS over measured-dropout frames */
-        double score_valid_frames;      /* ... and over valid frames */
+        double crps;                    /* mean CRPS per pixel-frame (NaN: no samples) */
+        double crps_dropout_frames;     /* mean CRPS over measured-dropout frames */
+        double crps_valid_frames;       /* ... and over valid frames */
         double crps_frames;             /* pixel-frames in the CRPS */
 } rsd_cmp_scores;
 
@@ -211,7 +215,7 @@ typedef struct rsd_cmp_bin {
         double pred_sigma_m;            /* √(Σ n_v σ_e² / Σ n_v) */
         double z_mean, z_std;
         double log_sigma_ratio;         /* mean ln(σ̂/σ_e) over pixels with >= min_valid */
-        double logloss, nll, score;     /* means: per frame, per valid sample, per CRPS frame */
+        double logloss, nll, crps;      /* means: per frame, per valid sample, per CRPS frame */
         double excess;                  /* the score's excess (excess.h) per pixel-frame */
         /* The bin's share of the totals; each sums to 1 over a table's bins (plus the
          * undefined share). share: of Σ CRPS when samples were given, else of

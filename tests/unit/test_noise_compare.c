@@ -113,7 +113,7 @@ static void score(const gen *g, bool explicit_p, uint64_t seed, const rsd_cmp_pa
 static void print_scores(const char *name, const rsd_cmp_scores *s) {
         printf("%-10s crps %.5f (drop %.4f valid %.5f) ll %.4f (const %.4f) brier %.4f rel %.5f "
                "skill %.3f ece %.4f nll %.3f joint %.3f z %.3f±%.3f med|lnσ| %.3f\n",
-               name, s->score, s->score_dropout_frames, s->score_valid_frames, s->logloss,
+               name, s->crps, s->crps_dropout_frames, s->crps_valid_frames, s->logloss,
                s->logloss_const, s->brier, s->brier_reliability, s->brier_skill, s->ece, s->nll,
                s->nll_joint, s->z_mean, s->z_std, s->median_abs_log_sigma_ratio);
 }
@@ -159,7 +159,7 @@ static void test_hand(void) {
         CHECK_NEAR(r.calib[b0].obs_rate, 0.25, 1e-12);
         CHECK_NEAR(r.calib[b1].pred_mean, p1, 1e-12);
         CHECK_NEAR(r.calib[b1].frames, 4, 0);
-        CHECK(isnan(r.all.score));
+        CHECK(isnan(r.all.crps));
         rsd_cmp_result_free(&r);
         rsd_cmp_acc_done(&a);
         rsd_cmp_pred_done(&pr);
@@ -201,10 +201,10 @@ static void test_crps_closed_form(void) {
         CHECK_INT(rsd_cmp_finish(&a, NULL, &r), 0);
         double direct = (rsd_crps_ensemble(v, 8, y[0]) + rsd_crps_ensemble(v, 8, 0) +
                          rsd_crps_ensemble(v, 8, y[2])) / 3;
-        printf("crps acc %.6f direct %.6f (dropout frames %.4f)\n", r.all.score, direct,
-               r.all.score_dropout_frames);
-        CHECK_NEAR(r.all.score, direct, 1e-6);
-        CHECK_NEAR(r.all.score_dropout_frames, rsd_crps_ensemble(v, 8, 0), 1e-6);
+        printf("crps acc %.6f direct %.6f (dropout frames %.4f)\n", r.all.crps, direct,
+               r.all.crps_dropout_frames);
+        CHECK_NEAR(r.all.crps, direct, 1e-6);
+        CHECK_NEAR(r.all.crps_dropout_frames, rsd_crps_ensemble(v, 8, 0), 1e-6);
         rsd_cmp_result_free(&r);
         rsd_cmp_acc_done(&a);
         rsd_cmp_samples_done(&s);
@@ -247,7 +247,7 @@ static void test_perfect_vs_wrong(void) {
         print_scores("perfect", &rp.all);
         print_scores("wrong", &rw.all);
         print_scores("perf/samp", &rs.all);
-        CHECK(rp.all.score < rw.all.score);
+        CHECK(rp.all.crps < rw.all.crps);
         /* the headline excess (excess.h): ≈ 0 for the true law, clearly > 0 for the wrong one
          * (σ twice too large and dropout wrong), parts adding up */
         printf("excess: perfect %.5f (dropout %.5f noise %.5f static %.5f), wrong %.5f (%.5f %.5f %.5f)\n",
@@ -273,7 +273,7 @@ static void test_perfect_vs_wrong(void) {
         CHECK_INT(rp.all.pixels, NPIX);
         CHECK_NEAR(rp.all.frames, (double)NPIX * NMEAS, 0);
         /* the sample-estimated prediction: same generator, noisier p̂ and σ̂ */
-        CHECK(rs.all.score < rw.all.score);
+        CHECK(rs.all.crps < rw.all.crps);
         CHECK_NEAR(rs.all.z_std, 1.0, 0.08);
         /* p̂ from 32 samples is noisy, so binning by it regresses to the mean: some ECE */
         CHECK(rs.all.ece < 0.05);
@@ -314,8 +314,8 @@ static void test_perfect_vs_wrong(void) {
         rsd_cmp_result dp, dw;
         score(&PERFECT, true, 11, &pd, &dp);
         score(&WRONG, true, 12, &pd, &dw);
-        printf("disparity crps: perfect %.5f px, wrong %.5f px\n", dp.all.score, dw.all.score);
-        CHECK(dp.all.score < dw.all.score);
+        printf("disparity crps: perfect %.5f px, wrong %.5f px\n", dp.all.crps, dw.all.crps);
+        CHECK(dp.all.crps < dw.all.crps);
         rsd_cmp_result_free(&dp);
         rsd_cmp_result_free(&dw);
 
