@@ -148,7 +148,7 @@ int rsd_cmp_pred_band_from_samples(const rsd_cmp_samples *s, const float *ref_m,
                                 continue;
                         double z = disp ? fB / x[j] : x[j];
                         nv++;
-                        if (fabs(fB / z - rd) > band_px) {
+                        if (rsd_band_outside(rd, fB, band_px, z)) {
                                 no++;
                                 continue;
                         }

@@ -287,7 +287,10 @@ static int collect_val(const rsd_noise_model *base, const rsd_fit_data *d, const
                 }
         w->px = calloc(cap ? cap : 1, sizeof(vpx));
         int *id_map = malloc((n_ids ? n_ids : 1) * sizeof(int));
-        if (!w->px || !id_map) {
+        size_t ns = (size_t)(d->n_scenes > 0 ? d->n_scenes : 1);
+        w->vs_blk0 = malloc(ns * sizeof(int));
+        w->vs_nblk = malloc(ns * sizeof(int));
+        if (!w->px || !id_map || !w->vs_blk0 || !w->vs_nblk) {
                 free(id_map);
                 return -ENOMEM;
         }
@@ -330,16 +333,6 @@ static int collect_val(const rsd_noise_model *base, const rsd_fit_data *d, const
                 }
                 id_base += (size_t)bw * (size_t)bh;
                 if (w->n_blocks > blk0) {
-                        int *a = realloc(w->vs_blk0, (size_t)(w->n_vscenes + 1) * sizeof(int));
-                        if (a)
-                                w->vs_blk0 = a;
-                        int *b = realloc(w->vs_nblk, (size_t)(w->n_vscenes + 1) * sizeof(int));
-                        if (b)
-                                w->vs_nblk = b;
-                        if (!a || !b) {
-                                rc = -ENOMEM;
-                                break;
-                        }
                         w->vs_blk0[w->n_vscenes] = blk0;
                         w->vs_nblk[w->n_vscenes] = w->n_blocks - blk0;
                         w->n_vscenes++;

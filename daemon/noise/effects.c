@@ -96,7 +96,11 @@ int rsd_pixel_pred_band(const rsd_pixel_pred *p, const rsd_effect_ctx *c, double
         /* main: the Gaussian in disparity truncated to the band (variance of a truncated
          * normal), mapped to depth by dz/dd = z²/fB at its centre */
         double zb = fB / D0, jz = zb * zb / fB, mass, var_d;
-        if (s > 0) {
+        if (s > 0 && (hi - D0) > 8 * s && (D0 - lo) > 8 * s) {
+                /* the common pixel: the tails beyond the band weigh < 1e-15 */
+                mass = 1;
+                var_d = s * s;
+        } else if (s > 0) {
                 double al = (lo - D0) / s, be = (hi - D0) / s;
                 mass = norm_cdf(be) - norm_cdf(al);
                 double pa = norm_pdf(al), pb = norm_pdf(be);

@@ -228,32 +228,56 @@ static inline double bernoulli_nll(double p, const rsd_fit_pixel *x) {
         return -(a + b);
 }
 
-/* The valid-depth term of fit.h for a pixel of a scene with band band_px (0: no split). */
+/* What the likelihood sees of a prediction: dropout p; with a band (fit.h) the outlier
+ * probability q and the inliers' variance v with their counts, else the variance v of every
+ * valid sample; μ, the mean offset, is not scored. */
+typedef struct lik_pt {
+        double p, mu, v, q;
+        int nv, n_in, n_out;
+        double m2;
+        bool ok;                /* a Gaussian term (valid samples and a valid component) */
+        bool band;
+} lik_pt;
+
+static inline lik_pt lik_of(const rsd_pixel_pred *pr, const rsd_fit_pixel *x, const rsd_effect_ctx *c, double qv,
+                            double band_px) {
+        lik_pt l = { .p = clamp_p(pr->p), .nv = x->n - x->k };
+        l.ok = l.nv > 0 && isfinite(pr->mean_z) && isfinite(pr->std_z);
+        l.n_in = l.nv;
+        l.m2 = x->m2;
+        if (l.ok) {
+                l.mu = pr->mean_z - x->f.z;
+                l.v = pr->std_z * pr->std_z + qv + 1e-18;
+                double q, vin;
+                if (band_px > 0 && rsd_pixel_pred_band(pr, c, band_px, &q, &vin) == 0) {
+                        l.band = true;
+                        l.q = clamp_p(q);
+                        l.v = vin + qv + 1e-18;
+                        l.n_out = x->n_out;
+                        l.n_in = l.nv - x->n_out;
+                        l.m2 = x->m2_in;
+                }
+        }
+        return l;
+}
+
+/* The valid-depth term of fit.h (with a band: the outliers' Bernoulli and the inliers'
+ * temporal Gaussian; without: the temporal Gaussian of every valid sample). */
+static inline double depth_nll(const lik_pt *l) {
+        if (!l->ok)
+                return 0;
+        double out = 0;
+        if (l->band)
+                out = -((l->n_out > 0 ? l->n_out * log(l->q) : 0) + (l->n_in > 0 ? l->n_in * log1p(-l->q) : 0));
+        if (l->n_in >= 2)
+                out += 0.5 * (l->n_in - 1) * log(2 * M_PI * l->v) + l->m2 / (2 * l->v);
+        return out;
+}
+
 static inline double gauss_nll(const rsd_pixel_pred *pr, const rsd_fit_pixel *x, const rsd_effect_ctx *c,
                                double quant_var, double band_px) {
-        int nv = x->n - x->k;
-        if (!isfinite(pr->mean_z) || !isfinite(pr->std_z))
-                return 0;
-        if (!(band_px > 0)) {
-                if (nv <= 1)
-                        return 0;
-                /* temporal channel only: the n_v − 1 deviations from the pixel's own mean */
-                double var = pr->std_z * pr->std_z + quant_var + 1e-18;
-                return 0.5 * (nv - 1) * log(2 * M_PI * var) + x->m2 / (2 * var);
-        }
-        if (nv <= 0)
-                return 0;
-        double q, vin;
-        if (rsd_pixel_pred_band(pr, c, band_px, &q, &vin) < 0)
-                return 0;
-        q = clamp_p(q);
-        int nin = nv - x->n_out;
-        double out = -((x->n_out > 0 ? x->n_out * log(q) : 0) + (nin > 0 ? nin * log1p(-q) : 0));
-        if (nin >= 2) {
-                double var = vin + quant_var + 1e-18;
-                out += 0.5 * (nin - 1) * log(2 * M_PI * var) + x->m2_in / (2 * var);
-        }
-        return out;
+        lik_pt l = lik_of(pr, x, c, quant_var, band_px);
+        return depth_nll(&l);
 }
 
 static void scene_ctx(const rsd_fit_scene *sc, const rsd_fit_pixel *x, rsd_effect_ctx *c) {
@@ -277,27 +301,11 @@ int rsd_fit_pixel_terms(const rsd_pixel_pred *pr, const rsd_fit_pixel *x, const 
                         rsd_fit_terms *t) {
         rsd_effect_ctx c;
         scene_ctx(sc, x, &c);
-        double u = sc->cam.depth_scale, qv = u * u / 12.0;
-        int nv = x->n - x->k;
-        *t = (rsd_fit_terms){ .p = pr->p, .dropout = bernoulli_nll(pr->p, x),
-                              .depth = gauss_nll(pr, x, &c, qv, sc->band_px), .q = NAN, .v = NAN,
-                              .n_in = nv, .n_out = 0, .m2 = x->m2 };
-        bool ok = nv > 0 && isfinite(pr->mean_z) && isfinite(pr->std_z);
-        if (!ok)
-                return 0;
-        t->mu = pr->mean_z - x->f.z;
-        if (sc->band_px > 0) {
-                double q, vin;
-                if (rsd_pixel_pred_band(pr, &c, sc->band_px, &q, &vin) < 0)
-                        return 0;
-                t->q = clamp_p(q);
-                t->v = vin + qv + 1e-18;
-                t->n_out = x->n_out;
-                t->n_in = nv - x->n_out;
-                t->m2 = x->m2_in;
-        } else {
-                t->v = pr->std_z * pr->std_z + qv + 1e-18;
-        }
+        double u = sc->cam.depth_scale;
+        lik_pt l = lik_of(pr, x, &c, u * u / 12.0, sc->band_px);
+        *t = (rsd_fit_terms){ .p = pr->p, .dropout = bernoulli_nll(pr->p, x), .depth = depth_nll(&l),
+                              .q = l.ok && l.band ? l.q : NAN, .v = l.ok ? l.v : NAN, .mu = l.ok ? l.mu : NAN,
+                              .n_in = l.n_in, .n_out = l.n_out, .m2 = l.m2 };
         return 0;
 }
 
@@ -664,39 +672,6 @@ static inline void pred_merge(rsd_pixel_pred *acc, const rsd_pixel_pred *s) {
                 acc->w_fly = s->w_fly;
                 acc->d_alt = s->d_alt;
         }
-}
-
-/* What the likelihood sees of a prediction: dropout p; with a band (fit.h) the outlier
- * probability q and the inliers' variance v with their counts, else the variance v of every
- * valid sample; μ, the mean offset, is not scored. */
-typedef struct lik_pt {
-        double p, mu, v, q;
-        int nv, n_in, n_out;
-        double m2;
-        bool ok;                /* a Gaussian term (valid samples and a valid component) */
-        bool band;
-} lik_pt;
-
-static inline lik_pt lik_of(const rsd_pixel_pred *pr, const rsd_fit_pixel *x, const rsd_effect_ctx *c, double qv,
-                            double band_px) {
-        lik_pt l = { .p = clamp_p(pr->p), .nv = x->n - x->k };
-        l.ok = l.nv > 0 && isfinite(pr->mean_z) && isfinite(pr->std_z);
-        l.n_in = l.nv;
-        l.m2 = x->m2;
-        if (l.ok) {
-                l.mu = pr->mean_z - x->f.z;
-                l.v = pr->std_z * pr->std_z + qv + 1e-18;
-                double q, vin;
-                if (band_px > 0 && rsd_pixel_pred_band(pr, c, band_px, &q, &vin) == 0) {
-                        l.band = true;
-                        l.q = clamp_p(q);
-                        l.v = vin + qv + 1e-18;
-                        l.n_out = x->n_out;
-                        l.n_in = l.nv - x->n_out;
-                        l.m2 = x->m2_in;
-                }
-        }
-        return l;
 }
 
 static size_t jac_scratch_size(const engine *e, int nq) {

@@ -42,9 +42,15 @@ typedef struct rsd_band_acc {
 /* ref_m: metres, 0 or non-finite = no reference. -EINVAL, -ENOMEM (b untouched on failure). */
 int rsd_band_acc_init(rsd_band_acc *b, size_t n, const float *ref_m, double fB, double band_px);
 void rsd_band_acc_done(rsd_band_acc *b);
+/* Whether a valid sample x (metres) lies outside the band around reference disparity rd (NaN:
+ * no reference, never outside). */
+static inline bool rsd_band_outside(double rd, double fB, double band_px, double x) {
+        double e = fB / x - rd;
+        return rd == rd && (e > band_px || -e > band_px);
+}
+
 static inline void rsd_band_acc_add(rsd_band_acc *b, size_t i, double x) {
-        float rd = b->ref_disp[i];
-        if (rd == rd && (b->fB / x - rd > b->band_px || rd - b->fB / x > b->band_px)) {
+        if (rsd_band_outside(b->ref_disp[i], b->fB, b->band_px, x)) {
                 b->n_out[i] += 1;
                 return;
         }

@@ -34,11 +34,6 @@ HIDDEN = {
     "edge_flying_pixels": {"edge_flying_pixels.s0": 3.0},
 }
 
-# Effects whose signature a median proxy GT absorbs for the most part, so their loop measures
-# against the simulator's clean depth (model.fit "gt": "truth"): edge fattening moves the
-# median's edge itself (effects.md §5.1), and what remains, flicker at the moved edge, looks
-# like the extra variance that incidence_angle gives the GT's smoothed edge ramps.
-NEEDS_TRUE_GT = {"edge_flying_pixels"}
 
 
 def params_arg(params):
@@ -98,7 +93,7 @@ def sim_args(hidden=None, params=None, truth="library"):
 def loop(tc, c, scenes, hidden=None, params=None, name="m", max_pixels=8000, samples=8, gt=None):
     """Fits the default model on scenes, diagnoses, adds the verdict (if any), refits, and
     scores the true model on the same held-out scenes. Returns a dict."""
-    gt = gt or ("truth" if hidden in NEEDS_TRUE_GT else "proxy")
+    gt = gt or "proxy"
     c.call("model.create", {"name": name})
     fit1 = run_job(tc, c, "model.fit", {"name": name, "scenes": scenes, "max_pixels": max_pixels,
                                         "samples": samples, "gt": gt})

@@ -365,6 +365,17 @@ static void test_band(void) {
         printf("band: Gaussian σ_d 0.1 px: q %.3g, σ_in %.4g m vs σ_z %.4g m\n", q, sqrt(v), pr.sigma_z);
         CHECK(q < 1e-6);
         CHECK(fabs(sqrt(v) / pr.sigma_z - 1) < 0.01);
+        /* a wide Gaussian: tails beyond ±2σ and the inliers' variance of a normal truncated
+         * there, 1 − 2·2φ(2)/(2Φ(2) − 1) = 0.7737 */
+        rsd_pixel_pred wide;
+        rsd_pixel_pred_init(&wide);
+        rsd_pred_add_var_d(&wide, 0.5 * 0.5);
+        rsd_pixel_pred_finish(&wide, &c);
+        CHECK_INT(rsd_pixel_pred_band(&wide, &c, 1.0, &q, &v), 0);
+        printf("band: Gaussian σ_d 0.5 px: q %.4f (2Φ(−2) = 0.0455), σ_in²/σ_z² %.4f (0.7737)\n", q,
+               v / (wide.sigma_z * wide.sigma_z));
+        CHECK(fabs(q - 0.0455) < 5e-4);
+        CHECK(fabs(v / (wide.sigma_z * wide.sigma_z) - 0.7737) < 2e-3);
         rsd_pixel_pred mix;
         rsd_pixel_pred_init(&mix);
         rsd_pred_add_var_d(&mix, 0.1 * 0.1);
