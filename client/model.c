@@ -1195,13 +1195,246 @@ static void none_reason(const cJSON *diag, char *buf, size_t n) {
                          why ? ": " : "", why ? why : "");
 }
 
+typedef enum improve_end {
+        ROUND_ADDED,            /* the verdict lowered the score and stays */
+        ROUND_NONE,             /* no verdict */
+        ROUND_NOT_LOWER,        /* the verdict did not lower the score: removed again */
+} improve_end;
+
+/* Round i of the loop: diagnose the best version, add the verdict, refit on the same split,
+ * keep it if the held-out score fell, else remove it again and refit. Appends the round to
+ * rounds (and the kept effect to added, a removed one to out), prints its row, and writes why
+ * the loop would stop here into reason. EXIT_OK with *end, or the exit status of a failure
+ * (im->error says why). */
+static int improve_round(improve *im, int64_t i, cJSON *rounds, cJSON *added, cJSON *out, char *reason,
+                         size_t reason_n, improve_end *end) {
+        char buf[1024], b[4][32];
+        int r;
+        cJSON *diag = NULL, *p;
+        double before = num_or_nan(im->scores, "score");
+        if (got_signal) {
+                im->cancelled = true;
+                improve_error(im, "interrupted before round %" PRId64, i);
+                return EXIT_DAEMON;
+        }
+        /* diagnose the best version so far */
+        p = name_params(im->name);
+        if (!p) {
+                return oom();
+        }
+        cJSON_AddNumberToObject(p, "version", (double)im->version);
+        if (arg_max_pixels > 0)
+                cJSON_AddNumberToObject(p, "max_pixels", (double)arg_max_pixels);
+        if (arg_candidates)
+                cJSON_AddItemToObject(p, "candidates", string_list(arg_candidates));
+        snprintf(buf, sizeof(buf), "Round %" PRId64 ": diagnosing model %s version %" PRId64, i, im->name,
+                 im->version);
+        r = improve_job(im, "model.diagnose", p, "diagnose", buf, &diag);
+        if (r != EXIT_OK)
+                return r;
+        const char *verdict = json_str(diag, "verdict");
+        const cJSON *cands = cJSON_GetObjectItemCaseSensitive(diag, "candidates"), *cand = NULL, *c;
+        cJSON_ArrayForEach(c, cands)
+                if (verdict && json_str(c, "effect") && strcmp(json_str(c, "effect"), verdict) == 0) {
+                        cand = c;
+                        break;
+                }
+        if (!cand)
+                cand = cJSON_GetArrayItem(cands, 0);
+        cJSON *round = cJSON_CreateObject();
+        cJSON_AddItemToArray(rounds, round);
+        cJSON_AddNumberToObject(round, "round", (double)i);
+        if (verdict)
+                cJSON_AddStringToObject(round, "verdict", verdict);
+        else
+                cJSON_AddNullToObject(round, "verdict");
+        if (json_str(cand, "effect"))
+                cJSON_AddStringToObject(round, "candidate", json_str(cand, "effect"));
+        else
+                cJSON_AddNullToObject(round, "candidate");
+        add_num_or_null(round, "gain", num_or_nan(cand, "gain"));
+        add_num_or_null(round, "gain_lo", num_or_nan(cand, "gain_lo"));
+        cJSON_AddNumberToObject(round, "version_before", (double)im->version);
+        add_num_or_null(round, "score_before", before);
+        if (!verdict) {
+                cJSON_AddNullToObject(round, "score_after");
+                cJSON_AddNullToObject(round, "parts");
+                none_reason(diag, reason, reason_n);
+                if (!arg_json) {
+                        improve_row(round);
+                        char *es = str_escape(reason), *sg = str_escape(json_str(diag, "significance"));
+                        printf("\nverdict: none: %s\n", es ? es : "");
+                        if (sg && *sg)
+                                printf("(%s)\n", sg);
+                        free(es);
+                        free(sg);
+                }
+                cJSON_Delete(diag);
+                *end = ROUND_NONE;
+                return EXIT_OK;
+        }
+        char effect[128];
+        snprintf(effect, sizeof(effect), "%s", verdict);
+        cJSON_Delete(diag);
+
+        /* add it: a new version of the newest one, which must be the one diagnosed */
+        int64_t added_version, parent;
+        r = improve_change(im, "model.add_effect", effect, &added_version, &parent);
+        if (r != EXIT_OK)
+                return r;
+        if (parent != im->version) {
+                improve_error(im, "model %s changed meanwhile: add-effect %s made version %" PRId64 " from "
+                              "version %" PRId64 ", not from version %" PRId64 "; the loop stops", im->name,
+                              effect, added_version, parent, im->version);
+                return EXIT_DAEMON;
+        }
+        cJSON_AddNumberToObject(round, "version_added", (double)added_version);
+
+        /* refit on the same split; keep it only if the held-out score fell */
+        cJSON *fitted = NULL;
+        snprintf(buf, sizeof(buf), "Round %" PRId64 ": fitting model %s version %" PRId64 " (add-effect %s)",
+                 i, im->name, added_version, effect);
+        r = improve_fit(im, added_version, buf, &fitted);
+        if (r != EXIT_OK)
+                return r;
+        const cJSON *sc = cJSON_GetObjectItemCaseSensitive(fitted, "scores");
+        double after = num_or_nan(sc, "score");
+        int64_t fitted_version = json_int(fitted, "version", 0);
+        cJSON_AddNumberToObject(round, "version_fitted", (double)fitted_version);
+        add_num_or_null(round, "score_after", after);
+        cJSON *parts = cJSON_AddObjectToObject(round, "parts");
+        add_num_or_null(parts, "dropout", num_or_nan(sc, "score_dropout"));
+        add_num_or_null(parts, "noise", num_or_nan(sc, "score_noise"));
+        add_num_or_null(parts, "static", num_or_nan(sc, "score_static"));
+        add_num_or_null(round, "crps_m_after", num_or_nan(sc, "crps_m"));
+        bool lower = after < before;
+        cJSON_AddBoolToObject(round, "kept", lower);
+        if (!arg_json)
+                improve_row(round);
+        if (lower) {
+                improve_set_best(im, fitted_version, sc);
+                cJSON_AddItemToArray(added, cJSON_CreateString(effect));
+                cJSON_Delete(fitted);
+                *end = ROUND_ADDED;
+                return EXIT_OK;
+        }
+        cJSON_Delete(fitted);
+
+        /* it did not help: remove it again and refit, so that the newest version is the best one */
+        snprintf(reason, reason_n, "adding %s did not lower the held-out score: %s -> %s "
+                 SCORE_UNIT, effect, sig4(before, b[0], 32), sig4(after, b[1], 32));
+        if (!arg_json)
+                printf("\n%s; removing it again and refitting on the same split.\n", reason);
+        int64_t removed_version;
+        r = improve_change(im, "model.remove_effect", effect, &removed_version, &parent);
+        if (r != EXIT_OK)
+                return r;
+        cJSON_AddNumberToObject(round, "version_removed", (double)removed_version);
+        snprintf(buf, sizeof(buf), "Fitting model %s version %" PRId64 " (remove-effect %s)", im->name,
+                 removed_version, effect);
+        r = improve_fit(im, removed_version, buf, &fitted);
+        if (r != EXIT_OK)
+                return r;
+        sc = cJSON_GetObjectItemCaseSensitive(fitted, "scores");
+        cJSON_AddNumberToObject(round, "version_refitted", (double)json_int(fitted, "version", 0));
+        add_num_or_null(round, "score_refitted", num_or_nan(sc, "score"));
+        cJSON_AddStringToObject(out, "removed_again", effect);
+        improve_set_best(im, json_int(fitted, "version", 0), sc);
+        size_t len = strlen(reason);
+        snprintf(reason + len, reason_n - len, "; removed it again (version %" PRId64 ") and refitted "
+                 "(version %" PRId64 ", score %s)", removed_version, im->version,
+                 sig4(num_or_nan(sc, "score"), b[0], 32));
+        if (!arg_json)
+                printf("Back at the effects of version %" PRId64 ": version %" PRId64 ", held-out score %s "
+                       SCORE_UNIT ".\n", json_int(round, "version_before", 0), im->version,
+                       sig4(num_or_nan(sc, "score"), b[0], 32));
+        cJSON_Delete(fitted);
+        *end = ROUND_NOT_LOWER;
+        return EXIT_OK;
+}
+
+/* The newest version (newest) is not fitted: fit it first, on the scenes asked for, else on
+ * the split of the fitted version it descends from. Takes *opt_scenes and *opt_val (either may
+ * be NULL). EXIT_OK and *fit, or an exit status (im->error or stderr says why). */
+static int improve_fit_first(improve *im, const cJSON *v, int64_t newest, cJSON **opt_scenes, cJSON **opt_val,
+                             cJSON **fit) {
+        rpc_msg *ma = NULL;
+        char buf[1024];
+        int r;
+        cJSON *p = name_params(im->name);
+        if (!p) {
+                return oom();
+        }
+        cJSON_AddNumberToObject(p, "version", (double)newest);
+        /* without a choice of scenes: the split of the fitted version it was made from (a
+         * user's add-effect, say), so that its score compares with that version's */
+        int64_t from = json_int(v, "parent", 0);
+        for (int steps = 0; !*opt_scenes && !*opt_val && !arg_label && from > 0 && steps < 100000; steps++) {
+                cJSON *q = name_params(im->name);
+                if (!q) {
+                        cJSON_Delete(p);
+                        return oom();
+                }
+                cJSON_AddNumberToObject(q, "version", (double)from);
+                r = improve_call(im, "model.get", q, &ma);
+                if (r != EXIT_OK) {
+                        cJSON_Delete(p);
+                        rpc_msg_free(ma);
+                        return r;
+                }
+                const cJSON *af = cJSON_GetObjectItemCaseSensitive(ma->result, "fit");
+                if (cJSON_IsTrue(cJSON_GetObjectItemCaseSensitive(ma->result, "fitted")) && cJSON_IsObject(af)) {
+                        *opt_scenes = cJSON_Duplicate(cJSON_GetObjectItemCaseSensitive(af, "train_scenes"), 1);
+                        *opt_val = cJSON_Duplicate(cJSON_GetObjectItemCaseSensitive(af, "val_scenes"), 1);
+                        const cJSON *e;
+                        cJSON_ArrayForEach(e, *opt_val)
+                                cJSON_AddItemToArray(*opt_scenes, cJSON_Duplicate(e, 1));
+                        if (!arg_gt && json_str(af, "gt"))
+                                cJSON_AddStringToObject(p, "gt", json_str(af, "gt"));
+                        if (arg_max_pixels <= 0 && json_int(af, "max_pixels_per_scene", 0) > 0)
+                                cJSON_AddNumberToObject(p, "max_pixels",
+                                                        (double)json_int(af, "max_pixels_per_scene", 0));
+                        if (notes_enabled())
+                                fprintf(stderr, "Fitting version %" PRId64 " on the scenes of version %"
+                                        PRId64 ", holding out the same ones\n", newest, from);
+                        ma = rpc_msg_free(ma);
+                        break;
+                }
+                from = json_int(ma->result, "parent", 0);
+                ma = rpc_msg_free(ma);
+        }
+        if (*opt_scenes && cJSON_GetArraySize(*opt_scenes) > 0) {
+                cJSON_AddItemToObject(p, "scenes", *opt_scenes);
+                *opt_scenes = NULL;
+        }
+        if (*opt_val && cJSON_GetArraySize(*opt_val) == 0) {
+                cJSON_Delete(*opt_val);
+                *opt_val = NULL;
+        }
+        if (arg_label)
+                cJSON_AddStringToObject(p, "label", arg_label);
+        if (*opt_val) {
+                cJSON_AddItemToObject(p, "val_scenes", *opt_val);
+                *opt_val = NULL;
+        }
+        if (arg_gt)
+                cJSON_AddStringToObject(p, "gt", arg_gt);
+        if (arg_max_pixels > 0)
+                cJSON_AddNumberToObject(p, "max_pixels", (double)arg_max_pixels);
+        if (arg_samples > 0)
+                cJSON_AddNumberToObject(p, "samples", (double)arg_samples);
+        snprintf(buf, sizeof(buf), "Version %" PRId64 " of model %s is not fitted: fitting it first", newest,
+                 im->name);
+        return improve_job(im, "model.fit", p, "fit", buf, fit);
+}
+
 int verb_model_improve(_unused_ int argc, char **argv) {
         const char *verb = "model improve";
         improve im = {.name = argv[0], .max_pixels = arg_max_pixels};
         int64_t max_rounds = arg_max_rounds > 0 ? arg_max_rounds : 3;
         cJSON *opt_scenes = NULL, *opt_val = NULL, *out = NULL, *rounds, *added, *fit = NULL;
-        rpc_msg *mv = NULL, *ma = NULL;
-        char buf[1024], b[4][32];
+        rpc_msg *mv = NULL;
+        char b[4][32];
         int r;
 
         if (strchr(im.name, '@'))
@@ -1243,73 +1476,7 @@ int verb_model_improve(_unused_ int argc, char **argv) {
         int64_t newest = json_int(v, "version", 0);
         const cJSON *vfit;
         if (!cJSON_IsTrue(cJSON_GetObjectItemCaseSensitive(v, "fitted"))) {
-                /* the newest version is not fitted: fit it first, on the scenes asked for */
-                cJSON *p = name_params(im.name);
-                if (!p) {
-                        r = oom();
-                        goto finish;
-                }
-                cJSON_AddNumberToObject(p, "version", (double)newest);
-                /* without a choice of scenes: the split of the fitted version it was made from (a
-                 * user's add-effect, say), so that its score compares with that version's */
-                int64_t from = json_int(v, "parent", 0);
-                for (int steps = 0; !opt_scenes && !opt_val && !arg_label && from > 0 && steps < 100000; steps++) {
-                        cJSON *q = name_params(im.name);
-                        if (!q) {
-                                cJSON_Delete(p);
-                                r = oom();
-                                goto finish;
-                        }
-                        cJSON_AddNumberToObject(q, "version", (double)from);
-                        r = improve_call(&im, "model.get", q, &ma);
-                        if (r != EXIT_OK) {
-                                cJSON_Delete(p);
-                                goto failed;
-                        }
-                        const cJSON *af = cJSON_GetObjectItemCaseSensitive(ma->result, "fit");
-                        if (cJSON_IsTrue(cJSON_GetObjectItemCaseSensitive(ma->result, "fitted")) && cJSON_IsObject(af)) {
-                                opt_scenes = cJSON_Duplicate(cJSON_GetObjectItemCaseSensitive(af, "train_scenes"), 1);
-                                opt_val = cJSON_Duplicate(cJSON_GetObjectItemCaseSensitive(af, "val_scenes"), 1);
-                                const cJSON *e;
-                                cJSON_ArrayForEach(e, opt_val)
-                                        cJSON_AddItemToArray(opt_scenes, cJSON_Duplicate(e, 1));
-                                if (!arg_gt && json_str(af, "gt"))
-                                        cJSON_AddStringToObject(p, "gt", json_str(af, "gt"));
-                                if (arg_max_pixels <= 0 && json_int(af, "max_pixels_per_scene", 0) > 0)
-                                        cJSON_AddNumberToObject(p, "max_pixels",
-                                                                (double)json_int(af, "max_pixels_per_scene", 0));
-                                if (notes_enabled())
-                                        fprintf(stderr, "Fitting version %" PRId64 " on the scenes of version %"
-                                                PRId64 ", holding out the same ones\n", newest, from);
-                                ma = rpc_msg_free(ma);
-                                break;
-                        }
-                        from = json_int(ma->result, "parent", 0);
-                        ma = rpc_msg_free(ma);
-                }
-                if (opt_scenes && cJSON_GetArraySize(opt_scenes) > 0) {
-                        cJSON_AddItemToObject(p, "scenes", opt_scenes);
-                        opt_scenes = NULL;
-                }
-                if (opt_val && cJSON_GetArraySize(opt_val) == 0) {
-                        cJSON_Delete(opt_val);
-                        opt_val = NULL;
-                }
-                if (arg_label)
-                        cJSON_AddStringToObject(p, "label", arg_label);
-                if (opt_val) {
-                        cJSON_AddItemToObject(p, "val_scenes", opt_val);
-                        opt_val = NULL;
-                }
-                if (arg_gt)
-                        cJSON_AddStringToObject(p, "gt", arg_gt);
-                if (arg_max_pixels > 0)
-                        cJSON_AddNumberToObject(p, "max_pixels", (double)arg_max_pixels);
-                if (arg_samples > 0)
-                        cJSON_AddNumberToObject(p, "samples", (double)arg_samples);
-                snprintf(buf, sizeof(buf), "Version %" PRId64 " of model %s is not fitted: fitting it first", newest,
-                         im.name);
-                r = improve_job(&im, "model.fit", p, "fit", buf, &fit);
+                r = improve_fit_first(&im, v, newest, &opt_scenes, &opt_val, &fit);
                 if (r != EXIT_OK)
                         goto failed;
                 cJSON_AddNumberToObject(out, "fitted_first", (double)json_int(fit, "version", 0));
@@ -1371,149 +1538,16 @@ int verb_model_improve(_unused_ int argc, char **argv) {
         snprintf(reason, sizeof(reason), "%" PRId64 " round%s run (--max-rounds); run it again to go on", max_rounds,
                  max_rounds == 1 ? "" : "s");
         for (int64_t i = 1; i <= max_rounds; i++) {
-                cJSON *diag = NULL, *p;
-                double before = num_or_nan(im.scores, "score");
-                if (got_signal) {
-                        im.cancelled = true;
-                        improve_error(&im, "interrupted before round %" PRId64, i);
-                        r = EXIT_DAEMON;
-                        goto failed;
-                }
-                /* diagnose the best version so far */
-                p = name_params(im.name);
-                if (!p) {
-                        r = oom();
-                        goto failed;
-                }
-                cJSON_AddNumberToObject(p, "version", (double)im.version);
-                if (arg_max_pixels > 0)
-                        cJSON_AddNumberToObject(p, "max_pixels", (double)arg_max_pixels);
-                if (arg_candidates)
-                        cJSON_AddItemToObject(p, "candidates", string_list(arg_candidates));
-                snprintf(buf, sizeof(buf), "Round %" PRId64 ": diagnosing model %s version %" PRId64, i, im.name,
-                         im.version);
-                r = improve_job(&im, "model.diagnose", p, "diagnose", buf, &diag);
+                improve_end end;
+                r = improve_round(&im, i, rounds, added, out, reason, sizeof(reason), &end);
                 if (r != EXIT_OK)
                         goto failed;
-                const char *verdict = json_str(diag, "verdict");
-                const cJSON *cands = cJSON_GetObjectItemCaseSensitive(diag, "candidates"), *cand = NULL, *c;
-                cJSON_ArrayForEach(c, cands)
-                        if (verdict && json_str(c, "effect") && strcmp(json_str(c, "effect"), verdict) == 0) {
-                                cand = c;
-                                break;
-                        }
-                if (!cand)
-                        cand = cJSON_GetArrayItem(cands, 0);
-                cJSON *round = cJSON_CreateObject();
-                cJSON_AddItemToArray(rounds, round);
-                cJSON_AddNumberToObject(round, "round", (double)i);
-                if (verdict)
-                        cJSON_AddStringToObject(round, "verdict", verdict);
-                else
-                        cJSON_AddNullToObject(round, "verdict");
-                if (json_str(cand, "effect"))
-                        cJSON_AddStringToObject(round, "candidate", json_str(cand, "effect"));
-                else
-                        cJSON_AddNullToObject(round, "candidate");
-                add_num_or_null(round, "gain", num_or_nan(cand, "gain"));
-                add_num_or_null(round, "gain_lo", num_or_nan(cand, "gain_lo"));
-                cJSON_AddNumberToObject(round, "version_before", (double)im.version);
-                add_num_or_null(round, "score_before", before);
-                if (!verdict) {
-                        cJSON_AddNullToObject(round, "score_after");
-                        cJSON_AddNullToObject(round, "parts");
-                        none_reason(diag, reason, sizeof(reason));
-                        if (!arg_json) {
-                                improve_row(round);
-                                char *es = str_escape(reason), *sg = str_escape(json_str(diag, "significance"));
-                                printf("\nverdict: none: %s\n", es ? es : "");
-                                if (sg && *sg)
-                                        printf("(%s)\n", sg);
-                                free(es);
-                                free(sg);
-                        }
-                        cJSON_Delete(diag);
+                if (end == ROUND_NONE)
                         stopped = "none";
+                if (end == ROUND_NOT_LOWER)
+                        stopped = "no_improvement";
+                if (end != ROUND_ADDED)
                         break;
-                }
-                char effect[128];
-                snprintf(effect, sizeof(effect), "%s", verdict);
-                cJSON_Delete(diag);
-
-                /* add it: a new version of the newest one, which must be the one diagnosed */
-                int64_t added_version, parent;
-                r = improve_change(&im, "model.add_effect", effect, &added_version, &parent);
-                if (r != EXIT_OK)
-                        goto failed;
-                if (parent != im.version) {
-                        improve_error(&im, "model %s changed meanwhile: add-effect %s made version %" PRId64 " from "
-                                      "version %" PRId64 ", not from version %" PRId64 "; the loop stops", im.name,
-                                      effect, added_version, parent, im.version);
-                        r = EXIT_DAEMON;
-                        goto failed;
-                }
-                cJSON_AddNumberToObject(round, "version_added", (double)added_version);
-
-                /* refit on the same split; keep it only if the held-out score fell */
-                cJSON *fitted = NULL;
-                snprintf(buf, sizeof(buf), "Round %" PRId64 ": fitting model %s version %" PRId64 " (add-effect %s)",
-                         i, im.name, added_version, effect);
-                r = improve_fit(&im, added_version, buf, &fitted);
-                if (r != EXIT_OK)
-                        goto failed;
-                const cJSON *sc = cJSON_GetObjectItemCaseSensitive(fitted, "scores");
-                double after = num_or_nan(sc, "score");
-                int64_t fitted_version = json_int(fitted, "version", 0);
-                cJSON_AddNumberToObject(round, "version_fitted", (double)fitted_version);
-                add_num_or_null(round, "score_after", after);
-                cJSON *parts = cJSON_AddObjectToObject(round, "parts");
-                add_num_or_null(parts, "dropout", num_or_nan(sc, "score_dropout"));
-                add_num_or_null(parts, "noise", num_or_nan(sc, "score_noise"));
-                add_num_or_null(parts, "static", num_or_nan(sc, "score_static"));
-                add_num_or_null(round, "crps_m_after", num_or_nan(sc, "crps_m"));
-                bool lower = after < before;
-                cJSON_AddBoolToObject(round, "kept", lower);
-                if (!arg_json)
-                        improve_row(round);
-                if (lower) {
-                        improve_set_best(&im, fitted_version, sc);
-                        cJSON_AddItemToArray(added, cJSON_CreateString(effect));
-                        cJSON_Delete(fitted);
-                        continue;
-                }
-                cJSON_Delete(fitted);
-
-                /* it did not help: remove it again and refit, so that the newest version is the best one */
-                stopped = "no_improvement";
-                snprintf(reason, sizeof(reason), "adding %s did not lower the held-out score: %s -> %s "
-                         SCORE_UNIT, effect, sig4(before, b[0], 32), sig4(after, b[1], 32));
-                if (!arg_json)
-                        printf("\n%s; removing it again and refitting on the same split.\n", reason);
-                int64_t removed_version;
-                r = improve_change(&im, "model.remove_effect", effect, &removed_version, &parent);
-                if (r != EXIT_OK)
-                        goto failed;
-                cJSON_AddNumberToObject(round, "version_removed", (double)removed_version);
-                snprintf(buf, sizeof(buf), "Fitting model %s version %" PRId64 " (remove-effect %s)", im.name,
-                         removed_version, effect);
-                r = improve_fit(&im, removed_version, buf, &fitted);
-                if (r != EXIT_OK)
-                        goto failed;
-                sc = cJSON_GetObjectItemCaseSensitive(fitted, "scores");
-                cJSON_AddNumberToObject(round, "version_refitted", (double)json_int(fitted, "version", 0));
-                add_num_or_null(round, "score_refitted", num_or_nan(sc, "score"));
-                cJSON_AddStringToObject(out, "removed_again", effect);
-                improve_set_best(&im, json_int(fitted, "version", 0), sc);
-                size_t len = strlen(reason);
-                snprintf(reason + len, sizeof(reason) - len, "; removed it again (version %" PRId64 ") and refitted "
-                         "(version %" PRId64 ", score %s)", removed_version, im.version,
-                         sig4(num_or_nan(sc, "score"), b[0], 32));
-                if (!arg_json)
-                        printf("Back at the effects of version %" PRId64 ": version %" PRId64 ", held-out score %s "
-                               SCORE_UNIT ".\n", json_int(round, "version_before", 0), im.version,
-                               sig4(num_or_nan(sc, "score"), b[0], 32));
-                cJSON_Delete(fitted);
-                break;
         }
         r = strcmp(stopped, "no_improvement") == 0 ? EXIT_DAEMON : EXIT_OK;
         cJSON_AddStringToObject(out, "stopped", stopped);
@@ -1544,7 +1578,6 @@ finish:
         cJSON_Delete(im.scenes);
         cJSON_Delete(im.val);
         rpc_msg_free(mv);
-        rpc_msg_free(ma);
         rpc_client_free(im.c);
         return r;
 }
