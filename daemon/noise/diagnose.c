@@ -38,11 +38,11 @@ double rsd_diag_feature_value(rsd_feature_id id, const rsd_pixel_features *f,
         case RSD_FEAT_BAND:
                 return f->u - d;
         case RSD_FEAT_THETA:
-                return f->theta * deg;
+                return f->has_normal ? f->theta * deg : NAN;
         case RSD_FEAT_THETA_X:
-                return f->theta_x * deg;
+                return f->has_normal ? f->theta_x * deg : NAN;
         case RSD_FEAT_THETA_Y:
-                return f->theta_y * deg;
+                return f->has_normal ? f->theta_y * deg : NAN;
         case RSD_FEAT_EDGE_DIST:
                 return far_of(f->edge_dist);
         case RSD_FEAT_EDGE_OFFSET:

@@ -575,7 +575,7 @@ int rsd_noise_camera_nominal(rsd_noise_camera_kind kind, int width, int height, 
 
 void rsd_pixel_features_init(rsd_pixel_features *f, double z, int u, int v) {
         *f = (rsd_pixel_features){
-                .z = z, .theta = 0, .theta_x = 0, .theta_y = 0,
+                .z = z, .theta = 0, .theta_x = 0, .theta_y = 0, .has_normal = true,
                 .edge_dist = INFINITY, .near_edge_offset = INFINITY, .near_edge_z = NAN, .far_edge_z = NAN,
                 .visible_right = true, .projector_lit = true,
                 .luma = 0.5, .ir = NAN, .texture = 0.1, .highlight = 0,

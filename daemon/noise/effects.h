@@ -63,6 +63,8 @@ typedef struct rsd_pixel_features {
         double theta;             /* incidence angle, rad [0, π/2) */
         double theta_x;           /* its component along the baseline (slant about vertical), rad */
         double theta_y;           /* its component across the baseline, rad */
+        bool has_normal;          /* the proxy GT gives a normal here; when false the angles
+                                   * are 0, which is not "facing the camera" */
         double edge_dist;         /* 2-D distance to the nearest depth edge, px (INFINITY: none) */
         double near_edge_offset;  /* signed horizontal offset to the nearest edge of a nearer
                                    * surface, px; negative on the shadow side (nearer surface to

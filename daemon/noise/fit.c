@@ -95,6 +95,7 @@ void rsd_fit_features_from_planes(const rsd_features *feat, size_t i, rsd_pixel_
         const int u = (int)(i % (size_t)W), v = (int)(i / (size_t)W);
 #define PL(id) (rsd_features_plane(feat, (id))[i])
         rsd_pixel_features_init(out, PL(RSD_FEAT_Z), u, v);
+        out->has_normal = isfinite(PL(RSD_FEAT_THETA));
         out->theta = deg2rad0(PL(RSD_FEAT_THETA));
         out->theta_x = deg2rad0(PL(RSD_FEAT_THETA_X));
         out->theta_y = deg2rad0(PL(RSD_FEAT_THETA_Y));
