@@ -337,6 +337,85 @@ void rsd_kl_backward(int n, int zdim, const float *mu, const float *logvar, floa
         }
 }
 
+double rsd_kl_per_dim(int n, int zdim, const float *mu, const float *logvar, double *kl_dim) {
+        double total = 0;
+        for (int j = 0; j < zdim; j++) {
+                double s = 0;
+                for (int i = 0; i < n; i++) {
+                        size_t k = (size_t)i * zdim + j;
+                        s += -0.5 * (1.0 + logvar[k] - (double)mu[k] * mu[k] - exp(logvar[k]));
+                }
+                kl_dim[j] = s / n;
+                total += kl_dim[j];
+        }
+        return total;
+}
+
+void rsd_kl_free_bits_backward(int n, int zdim, const float *mu, const float *logvar, const double *kl_dim,
+                               float free_bits, float scale, float *dmu, float *dlogvar) {
+        float k = scale / n;
+        for (int i = 0; i < n; i++)
+                for (int j = 0; j < zdim; j++) {
+                        if (kl_dim[j] < free_bits)
+                                continue;       /* max() takes the constant: no gradient */
+                        size_t q = (size_t)i * zdim + j;
+                        dmu[q] += k * mu[q];
+                        dlogvar[q] += k * 0.5f * (expf(logvar[q]) - 1.0f);
+                }
+}
+
+static double softplus(double x) {
+        return x > 0 ? x + log1p(exp(-x)) : log1p(exp(x));
+}
+
+double rsd_bce_logits_forward(size_t count, const float *logit, const float *label) {
+        double s = 0;
+        for (size_t i = 0; i < count; i++)
+                s += softplus(logit[i]) - (label[i] > 0 ? (double)logit[i] : 0.0);
+        return s;
+}
+
+void rsd_bce_logits_backward(size_t count, const float *logit, const float *label, float scale, float *dlogit) {
+        for (size_t i = 0; i < count; i++) {
+                double l = logit[i];
+                double p = l >= 0 ? 1.0 / (1.0 + exp(-l)) : exp(l) / (1.0 + exp(l));
+                dlogit[i] += scale * (float)(p - (label[i] > 0 ? 1.0 : 0.0));
+        }
+}
+
+static double clamp_t(float t) {
+        return t < -RSD_GAUSS_T_CLAMP ? -RSD_GAUSS_T_CLAMP : t > RSD_GAUSS_T_CLAMP ? RSD_GAUSS_T_CLAMP : t;
+}
+
+double rsd_gauss_nll_forward(size_t count, const float *mu, const float *t, const float *r, const float *label,
+                             float ln_sigma0, size_t *n_valid) {
+        const double half_ln_2pi = 0.5 * log(2 * M_PI);
+        double s = 0;
+        size_t nv = 0;
+        for (size_t i = 0; i < count; i++) {
+                if (label[i] > 0)
+                        continue;
+                double ls = ln_sigma0 + clamp_t(t[i]), z = ((double)r[i] - mu[i]) * exp(-ls);
+                s += 0.5 * z * z + ls + half_ln_2pi;
+                nv++;
+        }
+        if (n_valid)
+                *n_valid = nv;
+        return s;
+}
+
+void rsd_gauss_nll_backward(size_t count, const float *mu, const float *t, const float *r, const float *label,
+                            float ln_sigma0, float scale, float *dmu, float *dt) {
+        for (size_t i = 0; i < count; i++) {
+                if (label[i] > 0)
+                        continue;
+                double ls = ln_sigma0 + clamp_t(t[i]), inv = exp(-ls), z = ((double)r[i] - mu[i]) * inv;
+                dmu[i] += scale * (float)(-z * inv);
+                if (t[i] >= -RSD_GAUSS_T_CLAMP && t[i] <= RSD_GAUSS_T_CLAMP)
+                        dt[i] += scale * (float)(1.0 - z * z);
+        }
+}
+
 typedef struct adam_job {
         size_t count;
         float *p, *m, *v;

@@ -58,6 +58,28 @@ void rsd_mse_backward(size_t count, const float *y, const float *t, float scale,
 double rsd_kl_forward(int n, int zdim, const float *mu, const float *logvar);
 void rsd_kl_backward(int n, int zdim, const float *mu, const float *logvar, float scale, float *dmu, float *dlogvar);
 
+/* Per-dimension KL, averaged over n samples, into kl_dim[zdim]; returns Σ_j kl_dim[j]. */
+double rsd_kl_per_dim(int n, int zdim, const float *mu, const float *logvar, double *kl_dim);
+/* The gradient of scale·Σ_j max(kl_dim[j], free_bits) (free bits, Kingma et al. 2016): as
+ * rsd_kl_backward for the dimensions with kl_dim[j] >= free_bits, nothing for the others. */
+void rsd_kl_free_bits_backward(int n, int zdim, const float *mu, const float *logvar, const double *kl_dim,
+                               float free_bits, float scale, float *dmu, float *dlogvar);
+
+/* Bernoulli NLL from logits, summed over count values: Σ softplus(ℓ) − y·ℓ with y = 1 where
+ * label > 0, else 0. Backward adds scale·(sigmoid(ℓ) − y) to dlogit. */
+double rsd_bce_logits_forward(size_t count, const float *logit, const float *label);
+void rsd_bce_logits_backward(size_t count, const float *logit, const float *label, float scale, float *dlogit);
+
+/* Gaussian NLL of the values whose label is <= 0 (valid pixels), summed: with
+ * ln σ = ln_sigma0 + clamp(t, −10, 10), Σ ½((r − μ)/σ)² + ln σ + ½ ln 2π; *n_valid (may be
+ * NULL) counts them. Backward adds scale·∂/∂μ to dmu and scale·∂/∂t to dt (0 outside the
+ * clamp, as torch.clamp). */
+double rsd_gauss_nll_forward(size_t count, const float *mu, const float *t, const float *r, const float *label,
+                             float ln_sigma0, size_t *n_valid);
+void rsd_gauss_nll_backward(size_t count, const float *mu, const float *t, const float *r, const float *label,
+                            float ln_sigma0, float scale, float *dmu, float *dt);
+#define RSD_GAUSS_T_CLAMP 10.0f
+
 /* One Adam step (t >= 1 counts steps including this one), torch.optim.Adam without weight
  * decay: m = β1·m + (1−β1)·g; v = β2·v + (1−β2)·g²;
  * p −= lr·(m/(1−β1^t)) / (sqrt(v/(1−β2^t)) + eps). */

@@ -80,8 +80,26 @@ struct rsd_vae {
 
 /* ---- config ---- */
 
+const char *rsd_vae_variant_to_string(rsd_vae_variant v) {
+        return v == RSD_VAE_THESIS ? "thesis" : v == RSD_VAE_CALIBRATED ? "calibrated" : NULL;
+}
+
+int rsd_vae_variant_from_string(const char *s, rsd_vae_variant *ret) {
+        if (s && strcmp(s, "thesis") == 0)
+                *ret = RSD_VAE_THESIS;
+        else if (s && strcmp(s, "calibrated") == 0)
+                *ret = RSD_VAE_CALIBRATED;
+        else
+                return -EINVAL;
+        return 0;
+}
+
+int rsd_vae_out_channels(const rsd_vae_config *c) {
+        return c->variant == RSD_VAE_CALIBRATED ? 3 : 2;
+}
+
 void rsd_vae_config_default(rsd_vae_config *c, int size) {
-        *c = (rsd_vae_config){ .size = size, .kernel = 8, .z_dim = 100, .enc = { 32, 64, 128, 256, 256 },
+        *c = (rsd_vae_config){ .variant = RSD_VAE_THESIS, .free_bits = 0.05f, .sigma0 = 1e-3f, .size = size, .kernel = 8, .z_dim = 100, .enc = { 32, 64, 128, 256, 256 },
                                .up = { 256, 128, 64 }, .head = 32, .lambda = 100, .beta = 1, .lr = 2e-4f,
                                .beta1 = 0.5f, .beta2 = 0.999f, .adam_eps = 1e-8f, .bn_momentum = 0.1f,
                                .bn_eps = 1e-5f, .leak = 0.2f };
@@ -116,6 +134,12 @@ int rsd_vae_config_check(const rsd_vae_config *c, char *err, size_t errlen) {
                 return bad(err, errlen, "lambda and beta must be finite and >= 0");
         if (!(c->lr > 0 && isfinite(c->lr)))
                 return bad(err, errlen, "lr must be finite and > 0");
+        if (!rsd_vae_variant_to_string(c->variant))
+                return bad(err, errlen, "unknown variant %d", (int)c->variant);
+        if (!(c->free_bits >= 0 && isfinite(c->free_bits)))
+                return bad(err, errlen, "free_bits must be finite and >= 0");
+        if (!(c->sigma0 > 0 && isfinite(c->sigma0)))
+                return bad(err, errlen, "sigma0 must be finite and > 0");
         if (!(c->beta1 >= 0 && c->beta1 < 1) || !(c->beta2 >= 0 && c->beta2 < 1))
                 return bad(err, errlen, "beta1 and beta2 must be in [0, 1)");
         if (!(c->adam_eps > 0 && isfinite(c->adam_eps)) || !(c->bn_eps > 0 && isfinite(c->bn_eps)))
@@ -165,10 +189,12 @@ static void build_blocks(const rsd_vae_config *c, int batch, block *blk) {
                 snprintf(h0->name, sizeof(h0->name), "%s.0", h ? "drop" : "res");
                 snprintf(h1->name, sizeof(h1->name), "%s.1", h ? "drop" : "res");
                 rsd_conv_shape_convT(&h0->s, batch, c->up[2], c->head, 8 * b, 8 * b, k, 2, p);
-                rsd_conv_shape_convT(&h1->s, batch, c->head, 1, 16 * b, 16 * b, k, 2, p);
+                /* calibrated: the residual head gives μ and t, neither squashed */
+                bool cal = c->variant == RSD_VAE_CALIBRATED;
+                rsd_conv_shape_convT(&h1->s, batch, c->head, cal && !h ? 2 : 1, 16 * b, 16 * b, k, 2, p);
                 h0->transposed = h1->transposed = h0->decoder = h1->decoder = true;
                 h0->act = ACT_BN_LRELU;
-                h1->act = ACT_TANH;
+                h1->act = cal ? ACT_NONE : ACT_TANH;
                 h1->bias = true;
         }
 }
@@ -260,7 +286,8 @@ static void plan_activations(rsd_vae *v) {
         int n = v->batch;
         bool train = v->flags & RSD_VAE_TRAINING;
         size_t colmax = 0, tmpmax = 0;
-        v->gmax = (size_t)n * 2 * v->cfg.size * v->cfg.size;
+        int oc = rsd_vae_out_channels(&v->cfg);
+        v->gmax = (size_t)n * oc * v->cfg.size * v->cfg.size;
         for (int i = 0; i < N_BLOCKS; i++) {
                 block *b = &v->blk[i];
                 if (!block_used(v, b))
@@ -285,7 +312,7 @@ static void plan_activations(rsd_vae *v) {
         size_t nz = (size_t)n * v->cfg.z_dim;
         v->z = rsd_nn_arena_take(a, nz);
         v->cat = rsd_nn_arena_take(a, (size_t)n * in_count(&v->blk[B_UP0]));
-        v->out = rsd_nn_arena_take(a, (size_t)n * 2 * v->cfg.size * v->cfg.size);
+        v->out = rsd_nn_arena_take(a, (size_t)n * oc * v->cfg.size * v->cfg.size);
         if (train) {
                 v->eps = rsd_nn_arena_take(a, nz);
                 v->dz = rsd_nn_arena_take(a, nz);
@@ -335,6 +362,15 @@ static void init_weights(rsd_vae *v, uint64_t seed) {
                 if (b->rv >= 0)
                         for (size_t j = 0; j < v->t[b->rv].count; j++)
                                 v->t[b->rv].pub.data[j] = 1.0f;
+        }
+        /* calibrated: res.1 starts at 0 (μ = 0, σ = sigma0 everywhere), as enc_logvar does.
+         * From N(0, 0.02) on batch-normalised inputs μ and t have a spread of ~1: residual
+         * means of metres and σ e^-3 too small, a training NLL of 5e3 nats per pixel, and the
+         * first steps chase those pixels while BN's running averages drift (seen: validation
+         * NLL 8 → 52 in 16 steps). Its weight gradient is not 0, so it learns at once. */
+        if (v->cfg.variant == RSD_VAE_CALIBRATED) {
+                block *b = &v->blk[B_RES1];
+                memset(v->t[b->w].pub.data, 0, sizeof(float) * v->t[b->w].count);
         }
 }
 
@@ -557,13 +593,51 @@ static void decoder_forward(rsd_vae *v, const float *cond, const float *z, int n
         block_forward(v, &B[B_DROP0], in, n, train);
         block_forward(v, &B[B_DROP1], B[B_DROP0].y, n, train);
         size_t ss = (size_t)v->cfg.size * v->cfg.size;
-        rsd_concat_forward(n, 1, 1, ss, B[B_RES1].y, B[B_DROP1].y, v->out);
+        rsd_concat_forward(n, B[B_RES1].s.cout, 1, ss, B[B_RES1].y, B[B_DROP1].y, v->out);
 }
 
 static int check_call(const rsd_vae *v, const float *cond, const float *target, int n) {
         if (!(v->flags & RSD_VAE_TRAINING) || n < 1 || n > v->batch || !cond || !target)
                 return -EINVAL;
         return 0;
+}
+
+/* Latent dimensions whose batch KL is at least 0.01 nats ("active units", Burda et al.). */
+static int kl_active(const rsd_vae *v, int n) {
+        int zd = v->cfg.z_dim, active = 0;
+        for (int j = 0; j < zd; j++) {
+                double s = 0;
+                for (int i = 0; i < n; i++) {
+                        size_t k = (size_t)i * zd + j;
+                        s += -0.5 * (1.0 + v->logvar[k] - (double)v->mu[k] * v->mu[k] - exp(v->logvar[k]));
+                }
+                active += s / n >= 0.01;
+        }
+        return active;
+}
+
+/* The calibrated loss (vae.h): Bernoulli × Gaussian NLL per value, free-bits KL. The output
+ * of sample i is [μ, t, ℓ] (3·ss values); its target [r, label]. */
+static void calibrated_losses(rsd_vae *v, const float *target, int n, rsd_vae_losses *out) {
+        size_t ss = (size_t)v->cfg.size * v->cfg.size, nvalid = 0;
+        float ls0 = logf(v->cfg.sigma0);
+        double g = 0, c = 0;
+        for (int i = 0; i < n; i++) {
+                const float *o = v->out + (size_t)i * 3 * ss, *t = target + (size_t)i * 2 * ss;
+                size_t nv;
+                g += rsd_gauss_nll_forward(ss, o, o + ss, t, t + ss, ls0, &nv);
+                c += rsd_bce_logits_forward(ss, o + 2 * ss, t + ss);
+                nvalid += nv;
+        }
+        int zd = v->cfg.z_dim;
+        double kl_dim[zd > 0 ? zd : 1], kl = rsd_kl_per_dim(n, zd, v->mu, v->logvar, kl_dim), kl_fb = 0;
+        for (int j = 0; j < zd; j++)
+                kl_fb += kl_dim[j] > v->cfg.free_bits ? kl_dim[j] : v->cfg.free_bits;
+        double nss = (double)n * (double)ss;
+        if (out)
+                *out = (rsd_vae_losses){ .total = (c + g) / nss + v->cfg.beta * kl_fb / (double)ss,
+                                         .residual_mse = nvalid ? g / (double)nvalid : 0, .dropout_mse = c / nss,
+                                         .kl = kl, .kl_active = kl_active(v, n) };
 }
 
 /* Forward through encoder and decoder, and the losses. */
@@ -585,6 +659,10 @@ static void forward(rsd_vae *v, const float *cond, const float *target, const fl
         rsd_reparam_forward(nz, v->mu, v->logvar, v->eps, v->z);
         decoder_forward(v, cond, v->z, n, train);
 
+        if (v->cfg.variant == RSD_VAE_CALIBRATED) {
+                calibrated_losses(v, target, n, out);
+                return;
+        }
         size_t ss = (size_t)v->cfg.size * v->cfg.size;
         double res = 0, drop = 0;
         for (int i = 0; i < n; i++) {
@@ -596,7 +674,8 @@ static void forward(rsd_vae *v, const float *cond, const float *target, const fl
         double kl = rsd_kl_forward(n, v->cfg.z_dim, v->mu, v->logvar);
         if (out)
                 *out = (rsd_vae_losses){ .total = v->cfg.lambda * res + drop + v->cfg.beta * kl / (2.0 * ss),
-                                         .residual_mse = res, .dropout_mse = drop, .kl = kl };
+                                         .residual_mse = res, .dropout_mse = drop, .kl = kl,
+                                         .kl_active = kl_active(v, n) };
 }
 
 static void backward(rsd_vae *v, const float *cond, const float *target, int n) {
@@ -607,12 +686,23 @@ static void backward(rsd_vae *v, const float *cond, const float *target, int n) 
 
         /* Heads: the loss gradient of each output channel, then down to up.2's output (g1). */
         zero(g1, (size_t)n * out_count(&B[B_UP2]));
+        bool cal = v->cfg.variant == RSD_VAE_CALIBRATED;
         for (int h = 0; h < 2; h++) {
                 block *b0 = &B[h ? B_DROP0 : B_RES0], *b1 = &B[h ? B_DROP1 : B_RES1];
                 float scale = h ? 1.0f : v->cfg.lambda;
-                zero(g0, (size_t)n * ss);
-                for (int i = 0; i < n; i++)
-                        rsd_mse_backward(ss, b1->y + i * ss, target + (2 * i + h) * ss, scale / n, g0 + i * ss);
+                size_t oc = (size_t)b1->s.cout;
+                zero(g0, (size_t)n * oc * ss);
+                for (int i = 0; i < n; i++) {
+                        const float *t = target + (size_t)(2 * i) * ss, *y = b1->y + i * oc * ss;
+                        float *d = g0 + i * oc * ss;
+                        if (!cal)
+                                rsd_mse_backward(ss, y, t + h * ss, scale / n, d);
+                        else if (h)
+                                rsd_bce_logits_backward(ss, y, t + ss, (float)(1.0 / ((double)n * ss)), d);
+                        else
+                                rsd_gauss_nll_backward(ss, y, y + ss, t, t + ss, logf(v->cfg.sigma0),
+                                                       (float)(1.0 / ((double)n * ss)), d, d + ss);
+                }
                 zero(g2, (size_t)n * out_count(b0));
                 block_backward(v, b1, b0->y, n, g0, g2);
                 block_backward(v, b0, B[B_UP2].y, n, g2, g1);
@@ -655,7 +745,16 @@ static void backward(rsd_vae *v, const float *cond, const float *target, int n) 
         zero(v->dmu, nz);
         zero(v->dlogvar, nz);
         rsd_reparam_backward(nz, v->logvar, v->eps, v->dz, v->dmu, v->dlogvar);
-        rsd_kl_backward(n, v->cfg.z_dim, v->mu, v->logvar, (float)(v->cfg.beta / (2.0 * ss)), v->dmu, v->dlogvar);
+        if (cal) {
+                int zd = v->cfg.z_dim;
+                double kl_dim[zd > 0 ? zd : 1];
+                rsd_kl_per_dim(n, zd, v->mu, v->logvar, kl_dim);
+                rsd_kl_free_bits_backward(n, zd, v->mu, v->logvar, kl_dim, v->cfg.free_bits,
+                                          (float)(v->cfg.beta / (double)ss), v->dmu, v->dlogvar);
+        } else {
+                rsd_kl_backward(n, v->cfg.z_dim, v->mu, v->logvar, (float)(v->cfg.beta / (2.0 * ss)), v->dmu,
+                                v->dlogvar);
+        }
         zero(g0, (size_t)n * out_count(&B[B_ENC4]));
         block_backward(v, &B[B_MU], B[B_ENC4].y, n, v->dmu, g0);
         block_backward(v, &B[B_LOGVAR], B[B_ENC4].y, n, v->dlogvar, g0);
@@ -717,7 +816,7 @@ int rsd_vae_generate(rsd_vae *v, const float *cond, const float *z, int n, uint6
                 fill_gauss(&r, v->z, nz, 0.0f, 1.0f);
         }
         decoder_forward(v, cond, v->z, n, false);
-        memcpy(out, v->out, sizeof(float) * n * 2 * v->cfg.size * v->cfg.size);
+        memcpy(out, v->out, sizeof(float) * n * rsd_vae_out_channels(&v->cfg) * v->cfg.size * v->cfg.size);
         return 0;
 }
 
@@ -727,6 +826,9 @@ char *rsd_vae_config_to_json(const rsd_vae_config *c) {
         cJSON *o = cJSON_CreateObject();
         if (!o)
                 return NULL;
+        cJSON_AddStringToObject(o, "variant", rsd_vae_variant_to_string(c->variant));
+        cJSON_AddNumberToObject(o, "free_bits", c->free_bits);   /* read by the calibrated variant only */
+        cJSON_AddNumberToObject(o, "sigma0", c->sigma0);
         cJSON_AddNumberToObject(o, "size", c->size);
         cJSON_AddNumberToObject(o, "kernel", c->kernel);
         cJSON_AddNumberToObject(o, "z_dim", c->z_dim);
@@ -802,6 +904,9 @@ int rsd_vae_config_from_json(const char *json, rsd_vae_config *c) {
                 r = get_ints(o, "up", t.up, 3);
         if (r == 0)
                 r = get_int(o, "head", &t.head);
+        const cJSON *var = cJSON_GetObjectItemCaseSensitive(o, "variant");
+        if (r == 0 && var)
+                r = cJSON_IsString(var) ? rsd_vae_variant_from_string(var->valuestring, &t.variant) : -EINVAL;
         static const struct {
                 const char *key;
                 size_t off;
@@ -811,6 +916,7 @@ int rsd_vae_config_from_json(const char *json, rsd_vae_config *c) {
                 { "beta2", offsetof(rsd_vae_config, beta2) },       { "adam_eps", offsetof(rsd_vae_config, adam_eps) },
                 { "bn_momentum", offsetof(rsd_vae_config, bn_momentum) },
                 { "bn_eps", offsetof(rsd_vae_config, bn_eps) },     { "leak", offsetof(rsd_vae_config, leak) },
+                { "free_bits", offsetof(rsd_vae_config, free_bits) }, { "sigma0", offsetof(rsd_vae_config, sigma0) },
         };
         for (size_t i = 0; r == 0 && i < RSD_ARRAY_SIZE(floats); i++)
                 r = get_float(o, floats[i].key, (float *)((char *)&t + floats[i].off));

@@ -26,6 +26,29 @@
  * Adam (Kingma & Ba) with bias correction, lr 2e-4, β1 0.5 (DCGAN, Radford et al.), β2 0.999,
  * eps 1e-8, no weight decay.
  *
+ * Variant "calibrated" (rsd_vae_config.variant = RSD_VAE_CALIBRATED; the default for new
+ * training jobs). The thesis's heads estimate conditional means (MSE on a soft dropout label,
+ * thresholded at 0 when generating; a residual whose spread is only what z carries), so the
+ * generated noise is not the camera's. Here the decoder outputs a per-pixel distribution:
+ *   res.1   convT k×k s2 (bias) head → 2, no activation: channel 0 μ (residual mean, target
+ *           units), channel 1 t (log-σ offset); drop.1 as before but no activation: ℓ (logit).
+ *   output: 3×S×S: μ, t, ℓ.
+ * Loss of a batch of n (S² values per channel; y = 1 where target channel 1 > 0, i.e. the
+ * soft dropout label thresholded at 0; m = 1 − y; r = target channel 0):
+ *   ln σ = ln sigma0 + clamp(t, −10, 10)    (gradient 0 outside the clamp; sigma0 = 1e-3,
+ *                                            1 cm in the target's 10 m units, so t starts near
+ *                                            the data's scale instead of 7 nats away)
+ *   g    = m·(½((r − μ)/σ)² + ln σ + ½ ln 2π)            Gaussian NLL of valid pixels
+ *   c    = softplus(ℓ) − y·ℓ                              Bernoulli NLL (BCE with logits)
+ *   KL_j = (1/n) Σ_samples −½(1 + log σ²_j − μ_j² − σ²_j)  per latent dimension j
+ *   total = (1/(n·S²)) Σ (c + g) + β · Σ_j max(KL_j, free_bits) / S²
+ * i.e. the per-value ELBO of a Bernoulli × Gaussian decoder, with free bits (Kingma et al.
+ * 2016): a dimension whose batch KL is below free_bits gets no KL gradient, so the latent is
+ * not pushed to collapse. Reported: residual_mse → the mean g over valid pixels (nats),
+ * dropout_mse → the mean c (nats), kl = Σ_j KL_j, kl_active = dimensions with KL_j ≥ 0.01.
+ * Generation (daemon/vae/vae_gen.h) draws per pixel at the camera's resolution: ℓ, ln σ and μ
+ * are resized bilinearly, dropout ~ Bernoulli(sigmoid(ℓ)), residual ~ N(μ, σ²), no median.
+ *
  * Data conventions (the caller prepares them, daemon/vae/vae_data.c): NCHW float32 in
  * [−1, 1]. Condition: R, G, B (value/127.5 − 1) and depth (2·clip(d/10 m, 0, 1) − 1).
  * Target: residual (measured − GT)/10 m clipped to [−1, 1], 0 at dropout; dropout +1 where
@@ -45,7 +68,20 @@ extern "C" {
 
 #define RSD_VAE_LEVELS 5
 
+typedef enum rsd_vae_variant {
+        RSD_VAE_THESIS = 0,     /* the thesis's network and loss, unchanged (the reference) */
+        RSD_VAE_CALIBRATED = 1, /* per-pixel Bernoulli × Gaussian heads, ELBO with free bits */
+} rsd_vae_variant;
+
+/* "thesis" / "calibrated"; NULL or -EINVAL for anything else. */
+const char *rsd_vae_variant_to_string(rsd_vae_variant v);
+int rsd_vae_variant_from_string(const char *s, rsd_vae_variant *ret);
+
 typedef struct rsd_vae_config {
+        rsd_vae_variant variant;/* RSD_VAE_THESIS in rsd_vae_config_default (files without
+                                 * the key are thesis models) */
+        float free_bits;        /* nats per latent dimension (calibrated only), 0.05 */
+        float sigma0;           /* σ at t = 0, target units (calibrated only), 1e-3 */
         int size;               /* S: network input H = W, a multiple of 32; 256 */
         int kernel;             /* k of the strided layers, even, >= 2; 8 */
         int z_dim;              /* 100 */
@@ -89,7 +125,9 @@ size_t rsd_vae_memory(const rsd_vae *v);
 int64_t rsd_vae_step(const rsd_vae *v);        /* Adam steps taken */
 
 typedef struct rsd_vae_losses {
-        double total, residual_mse, dropout_mse, kl;
+        double total, residual_mse, dropout_mse, kl;    /* calibrated: residual_mse and
+                                                         * dropout_mse hold the NLLs above */
+        int kl_active;          /* latent dimensions with batch KL >= 0.01 nats */
 } rsd_vae_losses;
 
 /* One training step on n <= batch samples: forward (BN on batch statistics, running averages
@@ -106,7 +144,9 @@ int rsd_vae_eval(rsd_vae *v, const float *cond, const float *target, const float
 int rsd_vae_forward_backward(rsd_vae *v, const float *cond, const float *target, const float *eps, int n,
                              rsd_vae_losses *out);
 
-/* Decoder only, BN inference mode: out (n×2×S×S, tanh range) from the condition and z
+/* Channels of the output per sample: 2 (thesis) or 3 (calibrated). */
+int rsd_vae_out_channels(const rsd_vae_config *c);
+/* Decoder only, BN inference mode: out (n×C×S×S, C = rsd_vae_out_channels) from the condition and z
  * (n×z_dim; NULL: drawn from N(0, I) with `seed`, so a seed gives the same frames). */
 int rsd_vae_generate(rsd_vae *v, const float *cond, const float *z, int n, uint64_t seed, float *out);
 

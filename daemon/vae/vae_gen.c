@@ -7,6 +7,7 @@
 
 #include "common/util.h"
 #include "daemon/image/image.h"
+#include "daemon/nn/layers.h"
 #include "daemon/vae/vae_data.h"
 
 #define MEDIAN_K 7      /* thesis §4.3.3: removes the transposed convolutions' grid artifacts */
@@ -15,7 +16,7 @@ struct rsd_vae_gen {
         rsd_vae *v;
         int batch;
         float *cond, *z, *out;          /* batch-sized */
-        float *plane, *filtered, *up_res, *up_drop;
+        float *plane, *filtered, *up_res, *up_drop, *up_sigma;
         int up_w, up_h;
 };
 
@@ -33,7 +34,7 @@ int rsd_vae_gen_new(const uint8_t *weights, size_t len, int batch, rsd_vae_gen *
         size_t ss = (size_t)c->size * (size_t)c->size;
         g->cond = malloc((size_t)batch * 4 * ss * sizeof(float));
         g->z = malloc((size_t)batch * (size_t)c->z_dim * sizeof(float));
-        g->out = malloc((size_t)batch * 2 * ss * sizeof(float));
+        g->out = malloc((size_t)batch * rsd_vae_out_channels(c) * ss * sizeof(float));
         g->plane = malloc(ss * sizeof(float));
         g->filtered = malloc(ss * sizeof(float));
         if (!g->cond || !g->z || !g->out || !g->plane || !g->filtered) {
@@ -56,6 +57,7 @@ void rsd_vae_gen_free(rsd_vae_gen *g) {
         free(g->filtered);
         free(g->up_res);
         free(g->up_drop);
+        free(g->up_sigma);
         free(g);
 }
 
@@ -112,6 +114,34 @@ static void draw_z(float *z, int dim, uint64_t seed, int j) {
         rsd_vae_normal_fill(z, (size_t)dim, rsd_hash64(seed ^ rsd_hash64((uint64_t)j + 1)));
 }
 
+/* One calibrated frame (vae.h): the maps μ, ln σ, ℓ resized to w×h, then per pixel
+ * dropout ~ Bernoulli(sigmoid(ℓ)), residual ~ N(μ, σ²), so neighbouring camera pixels get
+ * their own draws. */
+static int calibrated_frame(rsd_vae_gen *g, const float *o, const float *gt_m, int w, int h, uint64_t seed,
+                            float *dst) {
+        const rsd_vae_config *c = rsd_vae_get_config(g->v);
+        int S = c->size, k;
+        size_t ss = (size_t)S * S, np = (size_t)w * (size_t)h;
+        float ls0 = logf(c->sigma0);
+        for (size_t i = 0; i < ss; i++) {
+                float t = o[ss + i];
+                g->plane[i] = ls0 + (t < -RSD_GAUSS_T_CLAMP ? -RSD_GAUSS_T_CLAMP : t > RSD_GAUSS_T_CLAMP ? RSD_GAUSS_T_CLAMP : t);
+        }
+        if ((k = rsd_image_resize_f32(o, S, S, g->up_res, w, h, 0)) < 0 ||
+            (k = rsd_image_resize_f32(g->plane, S, S, g->up_sigma, w, h, 0)) < 0 ||
+            (k = rsd_image_resize_f32(o + 2 * ss, S, S, g->up_drop, w, h, 0)) < 0)
+                return k;
+        rsd_rng r;
+        rsd_rng_seed(&r, seed);
+        for (size_t i = 0; i < np; i++) {
+                double p = 1.0 / (1.0 + exp(-(double)g->up_drop[i]));
+                double u = rsd_rng_uniform(&r), n = rsd_rng_gauss(&r);
+                double d = gt_m[i] + (g->up_res[i] + exp(g->up_sigma[i]) * n) * RSD_VAE_RESIDUAL_SCALE_M;
+                dst[i] = u < p || !(gt_m[i] > 0) || !(d > 0) ? 0.0f : (float)d;
+        }
+        return 0;
+}
+
 int rsd_vae_gen_frames(rsd_vae_gen *g, const float *gt_m, const uint8_t *rgb, int w, int h, int n, uint64_t seed,
                        float *out) {
         const rsd_vae_config *c = rsd_vae_get_config(g->v);
@@ -122,11 +152,13 @@ int rsd_vae_gen_frames(rsd_vae_gen *g, const float *gt_m, const uint8_t *rgb, in
         if (g->up_w != w || g->up_h != h) {
                 free(g->up_res);
                 free(g->up_drop);
+                free(g->up_sigma);
                 g->up_res = malloc(np * sizeof(float));
                 g->up_drop = malloc(np * sizeof(float));
+                g->up_sigma = malloc(np * sizeof(float));
                 g->up_w = w;
                 g->up_h = h;
-                if (!g->up_res || !g->up_drop) {
+                if (!g->up_res || !g->up_drop || !g->up_sigma) {
                         g->up_w = g->up_h = 0;
                         return -ENOMEM;
                 }
@@ -142,7 +174,12 @@ int rsd_vae_gen_frames(rsd_vae_gen *g, const float *gt_m, const uint8_t *rgb, in
                         draw_z(g->z + (size_t)b * c->z_dim, c->z_dim, seed, done + b);
                 if ((k = rsd_vae_generate(g->v, g->cond, g->z, m, seed, g->out)) < 0)
                         return k;
-                for (int b = 0; b < m; b++) {
+                for (int b = 0; b < m && c->variant == RSD_VAE_CALIBRATED; b++)
+                        if ((k = calibrated_frame(g, g->out + (size_t)b * 3 * ss, gt_m, w, h,
+                                                  rsd_hash64(seed ^ rsd_hash64((uint64_t)(done + b) + 1) ^ 0xca1ull),
+                                                  out + (size_t)(done + b) * np)) < 0)
+                                return k;
+                for (int b = 0; b < m && c->variant == RSD_VAE_THESIS; b++) {
                         const float *res = g->out + (size_t)b * 2 * ss, *drop = res + ss;
                         if ((k = rsd_vae_median_filter(res, g->filtered, S, S, MEDIAN_K)) < 0 ||
                             (k = rsd_image_resize_f32(g->filtered, S, S, g->up_res, w, h, 0)) < 0 ||

@@ -1,4 +1,5 @@
-/* Noisy depth frames from a trained VAE (thesis §4.3.3, Figs. 4.15–4.17):
+/* Noisy depth frames from a trained VAE. Variant calibrated: per-pixel draws at the
+ * scene's resolution from the decoded distribution (vae.h). Variant thesis (§4.3.3, Figs. 4.15–4.17):
  * z ~ N(0, I); decode with the scene's condition; a 7×7 median on the residual; bilinear
  * resize of both channels to the scene's size; dropout where the resized dropout channel is
  * > 0; depth = GT + residual·10 m, 0 where dropped (or where the GT has a hole). Frame j of a

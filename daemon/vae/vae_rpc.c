@@ -20,10 +20,11 @@ static const int_param int_params[] = {
 };
 
 int rsd_rpc_train_start(rsd_daemon *d, rsd_client *c, const cJSON *params, rsd_reply *r) {
-        const char *kind, *name, *label, *gt;
+        const char *kind, *name, *label, *gt, *variant;
         (void)c;
         if (rsd_rpc_param_str(r, params, "kind", 16, &kind) < 0 || rsd_rpc_param_str(r, params, "name", 64, &name) < 0 ||
             rsd_rpc_param_str(r, params, "label", 200, &label) < 0 || rsd_rpc_param_str(r, params, "gt", 8, &gt) < 0 ||
+            rsd_rpc_param_str(r, params, "variant", 16, &variant) < 0 ||
             rsd_rpc_no_jobs(d, r) < 0)
                 return r->error_code;
         if (!kind)
@@ -55,6 +56,8 @@ int rsd_rpc_train_start(rsd_daemon *d, rsd_client *c, const cJSON *params, rsd_r
                 cJSON_AddStringToObject(p, "label", label);
         if (gt)
                 cJSON_AddStringToObject(p, "gt", gt);
+        /* written always: the job's own record says what it trains */
+        cJSON_AddStringToObject(p, "variant", variant ? variant : "calibrated");
         for (size_t i = 0; i < sizeof(int_params) / sizeof(int_params[0]); i++) {
                 int64_t v;
                 const int_param *ip = &int_params[i];

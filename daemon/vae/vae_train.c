@@ -31,6 +31,12 @@ static double num(const cJSON *p, const char *k, double def) {
 int rsd_vae_train_config(const cJSON *params, rsd_vae_config *cfg, char *err, size_t errlen) {
         int size = (int)num(params, "size", 256);
         rsd_vae_config_default(cfg, size);
+        /* absent in a job queued before variants existed: those trained the thesis's */
+        const cJSON *var = cJSON_GetObjectItemCaseSensitive(params, "variant");
+        if (var && (!cJSON_IsString(var) || rsd_vae_variant_from_string(var->valuestring, &cfg->variant) < 0)) {
+                snprintf(err, errlen, "parameter \"variant\" must be \"calibrated\" or \"thesis\"");
+                return -EINVAL;
+        }
         const cJSON *over = cJSON_GetObjectItemCaseSensitive(params, "config");
         if (over && !cJSON_IsNull(over)) {
                 if (!cJSON_IsObject(over)) {
@@ -111,7 +117,7 @@ static int state_parse(const char *json, train_state *t) {
 /* ---- helpers ---- */
 
 typedef struct loss_sum {
-        double total, res, drop, kl;
+        double total, res, drop, kl, kl_active;
         int n;
 } loss_sum;
 
@@ -120,16 +126,20 @@ static void loss_add(loss_sum *s, const rsd_vae_losses *l, int n) {
         s->res += l->residual_mse * n;
         s->drop += l->dropout_mse * n;
         s->kl += l->kl * n;
+        s->kl_active += (double)l->kl_active * n;
         s->n += n;
 }
 
-static cJSON *loss_json(const loss_sum *s) {
+/* The loss parts under their own names: the calibrated variant's are likelihoods. */
+static cJSON *loss_json(const loss_sum *s, rsd_vae_variant variant) {
         cJSON *o = cJSON_CreateObject();
         double n = s->n ? s->n : 1;
+        bool cal = variant == RSD_VAE_CALIBRATED;
         cJSON_AddNumberToObject(o, "total", s->total / n);
-        cJSON_AddNumberToObject(o, "residual_mse", s->res / n);
-        cJSON_AddNumberToObject(o, "dropout_mse", s->drop / n);
+        cJSON_AddNumberToObject(o, cal ? "residual_nll" : "residual_mse", s->res / n);
+        cJSON_AddNumberToObject(o, cal ? "dropout_nll" : "dropout_mse", s->drop / n);
         cJSON_AddNumberToObject(o, "kl", s->kl / n);
+        cJSON_AddNumberToObject(o, "kl_active", s->kl_active / n);
         return o;
 }
 
@@ -474,8 +484,8 @@ int rsd_vae_train_run(rsd_job_ctx *c) {
                 }
                 cJSON *h = cJSON_CreateObject();
                 cJSON_AddNumberToObject(h, "epoch", ts.epoch);
-                cJSON_AddItemToObject(h, "train", loss_json(&tl));
-                cJSON_AddItemToObject(h, "val", loss_json(&vl));
+                cJSON_AddItemToObject(h, "train", loss_json(&tl, cfg.variant));
+                cJSON_AddItemToObject(h, "val", loss_json(&vl, cfg.variant));
                 cJSON_AddNumberToObject(h, "seconds", rsd_now_usec() / 1e6 - t_epoch);
                 cJSON_AddItemToArray(ts.history, h);
                 char *user = state_json(&ts);

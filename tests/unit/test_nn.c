@@ -483,6 +483,119 @@ static void test_elementwise(void) {
         free(e.x), free(e.x2), free(e.x3), free(e.y), free(e.r), free(d1), free(d2);
 }
 
+/* ---- the calibrated variant's likelihood layers ---- */
+
+typedef struct lik_case {
+        int kind;
+        size_t n;
+        float *mu, *t, *r, *label, *logit, *lv;
+        double *kl_dim;
+        float ls0, fb;
+} lik_case;
+
+enum { LIK_GAUSS, LIK_BCE, LIK_KL_FB };
+
+static double lik_loss(void *ctx) {
+        lik_case *c = ctx;
+        switch (c->kind) {
+        case LIK_GAUSS:
+                return 3.0 * rsd_gauss_nll_forward(c->n, c->mu, c->t, c->r, c->label, c->ls0, NULL);
+        case LIK_BCE:
+                return 3.0 * rsd_bce_logits_forward(c->n, c->logit, c->label);
+        case LIK_KL_FB: {       /* Σ_j max(KL_j, fb), n = 4 samples × 6 dims */
+                double kd[6], s = 0;
+                rsd_kl_per_dim(4, 6, c->mu, c->lv, kd);
+                for (int j = 0; j < 6; j++)
+                        s += kd[j] > c->fb ? kd[j] : c->fb;
+                return 3.0 * s;
+        }
+        }
+        return 0;
+}
+
+static void test_likelihoods(void) {
+        const size_t n = 24;
+        lik_case c = { .n = n, .mu = randv(n, 0.5f), .t = randv(n, 2), .r = randv(n, 0.5f), .label = randv(n, 1),
+                       .logit = randv(n, 3), .lv = randv(n, 1), .ls0 = -1.0f };
+        float *d1 = zeros(n), *d2 = zeros(n);
+        c.t[0] = 11.0f;         /* outside the clamp: no gradient, σ as at 10 */
+        c.t[1] = -12.0f;
+        c.label[0] = c.label[1] = -0.5f;        /* valid, so the clamp is seen */
+
+        /* Gaussian NLL by hand, valid pixels only */
+        c.kind = LIK_GAUSS;
+        size_t nv = 0, want_nv = 0;
+        double want = 0;
+        for (size_t i = 0; i < n; i++) {
+                if (c.label[i] > 0)
+                        continue;
+                double t = c.t[i] > 10 ? 10 : c.t[i] < -10 ? -10 : c.t[i], ls = -1.0 + t;
+                double z = ((double)c.r[i] - c.mu[i]) / exp(ls);
+                want += 0.5 * z * z + ls + 0.5 * log(2 * M_PI);
+                want_nv++;
+        }
+        double got = rsd_gauss_nll_forward(n, c.mu, c.t, c.r, c.label, c.ls0, &nv);
+        if (!(fabs(got - want) < 1e-9 * fabs(want)))
+                fprintf(stderr, "gauss nll %.17g want %.17g\n", got, want);
+        CHECK(nv == want_nv && nv > 4 && nv < n - 4);
+        CHECK(fabs(got - want) < 1e-9 * fabs(want));
+        rsd_gauss_nll_backward(n, c.mu, c.t, c.r, c.label, c.ls0, 3.0f, d1, d2);
+        CHECK(d2[0] == 0 && d2[1] == 0);
+        for (size_t i = 0; i < n; i++)
+                if (c.label[i] > 0)
+                        CHECK(d1[i] == 0 && d2[i] == 0);
+        c.t[0] = 1.5f;  /* the FD check stays inside the clamp but for index 1 (FD of 0 there) */
+        memset(d1, 0, sizeof(float) * n);
+        memset(d2, 0, sizeof(float) * n);
+        rsd_gauss_nll_backward(n, c.mu, c.t, c.r, c.label, c.ls0, 3.0f, d1, d2);
+        fd_check("gauss nll FD mu", c.mu, n, d1, lik_loss, &c, 1e-3f, 2e-3);
+        fd_check("gauss nll FD t", c.t, n, d2, lik_loss, &c, 1e-3f, 2e-3);
+
+        /* BCE with logits: softplus(ℓ) − yℓ, stable for large |ℓ| */
+        c.kind = LIK_BCE;
+        c.logit[2] = 80.0f;
+        c.logit[3] = -80.0f;
+        want = 0;
+        for (size_t i = 0; i < n; i++)
+                want += log1p(exp(-fabs(c.logit[i]))) + fmax(c.logit[i], 0) - (c.label[i] > 0 ? c.logit[i] : 0);
+        got = rsd_bce_logits_forward(n, c.logit, c.label);
+        CHECK(isfinite(got) && fabs(got - want) < 1e-9 * fabs(want));
+        memset(d1, 0, sizeof(float) * n);
+        rsd_bce_logits_backward(n, c.logit, c.label, 3.0f, d1);
+        fd_check("bce FD", c.logit, n, d1, lik_loss, &c, 1e-3f, 2e-3);
+
+        /* per-dimension KL sums to rsd_kl_forward; free bits cut the gradient of small dims */
+        c.kind = LIK_KL_FB;
+        double kd[6];
+        double tot = rsd_kl_per_dim(4, 6, c.mu, c.lv, kd);
+        CHECK(fabs(tot - rsd_kl_forward(4, 6, c.mu, c.lv)) < 1e-9 * fabs(tot));
+        double sorted[6];
+        memcpy(sorted, kd, sizeof(kd));
+        for (int i = 0; i < 6; i++)
+                for (int j = i + 1; j < 6; j++)
+                        if (sorted[j] < sorted[i]) {
+                                double x = sorted[i];
+                                sorted[i] = sorted[j];
+                                sorted[j] = x;
+                        }
+        c.fb = (float)(0.5 * (sorted[2] + sorted[3]));  /* 3 dims below, 3 above */
+        memset(d1, 0, sizeof(float) * n);
+        memset(d2, 0, sizeof(float) * n);
+        rsd_kl_free_bits_backward(4, 6, c.mu, c.lv, kd, c.fb, 3.0f, d1, d2);
+        int zero_dims = 0;
+        for (int j = 0; j < 6; j++) {
+                bool z = true;
+                for (int i = 0; i < 4; i++)
+                        z = z && d1[i * 6 + j] == 0 && d2[i * 6 + j] == 0;
+                zero_dims += z;
+                CHECK(z == (kd[j] < c.fb));
+        }
+        CHECK(zero_dims == 3);
+        fd_check("kl free bits FD mu", c.mu, n, d1, lik_loss, &c, 1e-4f, 2e-3);
+        fd_check("kl free bits FD logvar", c.lv, n, d2, lik_loss, &c, 1e-4f, 2e-3);
+        free(c.mu), free(c.t), free(c.r), free(c.label), free(c.logit), free(c.lv), free(d1), free(d2);
+}
+
 static void test_adam(void) {
         /* (Checked to float rounding of 1 − β: 1 − 0.999f is 0.99998713e-3.)
          * By hand, lr 0.1, β 0.9/0.999, eps 1e-8, from m = v = 0:
@@ -624,6 +737,7 @@ int main(void) {
         test_epilogue();
         test_bn();
         test_elementwise();
+        test_likelihoods();
         test_adam();
         test_safetensors();
         return check_report("nn");
