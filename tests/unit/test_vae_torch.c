@@ -7,6 +7,12 @@
  * argument, the C export of the trained model is loaded back by PyTorch with
  * load_state_dict(strict=True) (scripts/torch/rsd_vae.py check-export).
  *
+ * Fixtures: k8_s32 and k4_s64 (variant thesis), cal_k4_s64 (variant calibrated: outputs μ, t, ℓ,
+ * 3 channels (rsd_vae_out_channels), the Bernoulli × Gaussian NLL with free bits; its losses
+ * have a 5th value, kl_active, compared exactly; the fixture is made so that in every training
+ * pass some latent dimensions are below free_bits and some above, and some t lie above the
+ * clamp at 10, none within 1e-3 of it — both branches of max and of the clamp are exercised).
+ *
  * Usage: test_vae_torch FIXTURE_DIR [PYTHON]
  *
  * Tolerances. The reference is float64; C is float32. The fixture script runs the same
@@ -36,6 +42,16 @@
  *                                          <= 3e-3 lr), and a gradient element as small as
  *                                          its rounding noise can move differently
  *   checkpoint round trip (C ↔ C)          exact
+ * The calibrated fixture (cal_k4_s64) against its own float32 torch run (make-vae-fixtures
+ * prints it): forward 1.2e-6 of scale, generate 5e-8, BN 4.5e-7, gradients 1.0e-5, weights
+ * after 3 steps 2.5e-4 lr; losses: total 2.5e-6 and residual 3.2e-5 relative, the worst at
+ * values near 0 (the NLLs are means of terms of both signs, ln σ < 0: step 2's residual NLL
+ * is −0.04, step 3's total −0.30), 2.7e-6 absolute; dropout 7e-8, KL 2.9e-3 relative but
+ * 3.4e-8 absolute (evaluation, KL 9e-6), kl_active exact. So the tolerances above, except
+ * that total and residual_mse of the calibrated variant get 5e-5 absolute on top of 1e-4
+ * relative (20x the float32 absolute error), and kl_active must be equal. The fixture can
+ * see the variant's own terms: without the clamp its total is 2% and gradients 14% of scale
+ * off, without free bits (β 300 there) 2e-4 and 2.5%.
  * The fixtures are chosen (by seed) so that no leaky ReLU input of a training pass lies within
  * 5e-6 of its tensor's RMS of 0: there float32 and float64 can fall on opposite sides of the
  * kink, and the gradient through that value jumps by (1 − leak), which no tolerance above
@@ -53,7 +69,7 @@
 
 #define N 3
 
-static const char *const LOSS_NAMES[4] = { "total", "residual_mse", "dropout_mse", "kl" };
+static const char *const LOSS_NAMES[5] = { "total", "residual_mse", "dropout_mse", "kl", "kl_active" };
 
 typedef struct fixture {
         const char *name;
@@ -169,18 +185,40 @@ static void compare_tensor(const fixture *fx, int kind, const char *ref_name, co
         free(ref);
 }
 
+/* Output channels per sample of the fixture's model: 2 (thesis) or 3 (calibrated). */
+static size_t out_channels(const fixture *fx) {
+        return (size_t)rsd_vae_out_channels(&fx->cfg);
+}
+
+/* Losses per row of the fixture's loss tensors: 4, or 5 with kl_active (the calibrated
+ * fixture's). "loss." is the forward pass's 0-dim tensors; else a [rows, cols] or [cols] F64. */
+static int loss_cols(const fixture *fx, const char *ref_name) {
+        if (strcmp(ref_name, "loss.") == 0)
+                return rsd_st_find(&fx->r, "loss.kl_active") ? 5 : 4;
+        const rsd_st_tensor *t = rsd_st_find(&fx->r, ref_name);
+        if (!t || t->ndim < 1 || t->ndim > 2 || (t->shape[t->ndim - 1] != 4 && t->shape[t->ndim - 1] != 5)) {
+                fprintf(stderr, "%s: F64 tensor %s missing or not of 4 or 5 losses per row\n", fx->name, ref_name);
+                exit(1);
+        }
+        return (int)t->shape[t->ndim - 1];
+}
+
 static void compare_losses(const fixture *fx, const char *what, const rsd_vae_losses *l, const char *ref_name,
                            size_t row) {
-        double got[4] = { l->total, l->residual_mse, l->dropout_mse, l->kl };
-        for (int k = 0; k < 4; k++) {
+        const int cols = loss_cols(fx, ref_name);
+        const bool calibrated = fx->cfg.variant == RSD_VAE_CALIBRATED;
+        double got[5] = { l->total, l->residual_mse, l->dropout_mse, l->kl, l->kl_active };
+        for (int k = 0; k < cols; k++) {
                 char nm[64];
                 double ref;
                 if (strcmp(ref_name, "loss.") == 0) {
                         snprintf(nm, sizeof(nm), "loss.%s", LOSS_NAMES[k]);
                         ref = fx_f64(fx, nm, 0);
                 } else
-                        ref = fx_f64(fx, ref_name, row * 4 + k);
-                double tol = 1e-4 * fabs(ref) + (k == 3 ? 2e-6 : 0), err = fabs(got[k] - ref);
+                        ref = fx_f64(fx, ref_name, row * (size_t)cols + (size_t)k);
+                /* kl_active is a count: exact. The calibrated NLLs (total, residual) can be near 0. */
+                double tol = k == 4 ? 0 : 1e-4 * fabs(ref) + (k == 3 ? 2e-6 : 0) + (calibrated && k <= 1 ? 5e-5 : 0),
+                       err = fabs(got[k] - ref);
                 char label[96];
                 snprintf(label, sizeof(label), "%s %s", what, LOSS_NAMES[k]);
                 if (!(err <= tol)) {
@@ -188,7 +226,7 @@ static void compare_losses(const fixture *fx, const char *what, const rsd_vae_lo
                                 fx->name, label, got[k], ref, err, err / fmax(fabs(ref), 1e-300), tol);
                         check_failed_count++;
                 }
-                double ratio = isfinite(err) ? err / tol : INFINITY;
+                double ratio = !isfinite(err) ? INFINITY : tol > 0 ? err / tol : err > 0 ? INFINITY : 0;
                 if (ratio > worsts[W_LOSS].ratio || !worsts[W_LOSS].tensor[0]) {
                         worsts[W_LOSS].ratio = ratio;
                         worsts[W_LOSS].err_rel = err / fmax(fabs(ref), 1e-300);
@@ -340,7 +378,9 @@ static void batch_free(batch *b) {
 /* Forward + backward from the initial weights: outputs, losses, gradients, running stats. */
 static void test_forward_backward(const fixture *fx) {
         const size_t s2 = (size_t)fx->cfg.size * fx->cfg.size, nz = (size_t)N * fx->cfg.z_dim;
+        const size_t ch = out_channels(fx);
         rsd_vae *v = load(fx, RSD_VAE_TRAINING);
+        CHECK_INT(rsd_vae_get_config(v)->variant, fx->cfg.variant);
         check_names(fx, v);
         batch in = batch_read(fx, "input");
         rsd_vae_losses l = {};
@@ -350,7 +390,7 @@ static void test_forward_backward(const fixture *fx) {
                 goto out;
         CHECK_INT(rsd_vae_step(v), 0);
         compare_losses(fx, "forward", &l, "loss.", 0);
-        compare_tensor(fx, W_FWD, "fwd.out", rsd_vae_last_output(v), N * 2 * s2, 2e-5, 0, 0);
+        compare_tensor(fx, W_FWD, "fwd.out", rsd_vae_last_output(v), N * ch * s2, 2e-5, 0, 0);
         compare_tensor(fx, W_FWD, "fwd.mu", rsd_vae_last_mu(v), nz, 2e-5, 0, 0);
         compare_tensor(fx, W_FWD, "fwd.logvar", rsd_vae_last_logvar(v), nz, 2e-5, 0, 0);
         for (int i = 0; i < rsd_vae_n_tensors(v); i++) {
@@ -417,10 +457,11 @@ static void compare_models_exact(const fixture *fx, const char *what, const rsd_
 /* Three Adam steps, evaluation, generation, the checkpoint round trip and the export. */
 static void test_train(const fixture *fx, const char *python) {
         const size_t s2 = (size_t)fx->cfg.size * fx->cfg.size, nz = (size_t)N * fx->cfg.z_dim;
+        const size_t ch = out_channels(fx);
         rsd_vae *v = load(fx, RSD_VAE_TRAINING), *v2 = NULL, *g = NULL;
         batch b[3] = { batch_read(fx, "input"), batch_read(fx, "train.1"), batch_read(fx, "train.2") };
         float *gz = fx_f32(fx, "gen.z", nz);
-        float *out = calloc(N * 2 * s2, sizeof(float)), *out2 = calloc(N * 2 * s2, sizeof(float));
+        float *out = calloc(N * ch * s2, sizeof(float)), *out2 = calloc(N * ch * s2, sizeof(float));
         uint8_t *ck = NULL;
         size_t ck_len = 0;
         char err[256] = "";
@@ -445,15 +486,15 @@ static void test_train(const fixture *fx, const char *python) {
 
         r = rsd_vae_generate(v, b[0].cond, gz, N, 0, out);
         CHECK_INT(r, 0);
-        compare_tensor(fx, W_GEN, "gen.out", out, N * 2 * s2, 2e-5, 0, 0);
+        compare_tensor(fx, W_GEN, "gen.out", out, N * ch * s2, 2e-5, 0, 0);
         /* generation of one sample is that sample's row of the batch (BN in inference mode) */
         r = rsd_vae_generate(v, b[0].cond + 4 * s2, gz + fx->cfg.z_dim, 1, 0, out2);
         CHECK_INT(r, 0);
-        compare(fx, W_GEN, "gen.out[1] alone", out2, out + 2 * s2, 2 * s2, 2e-5, 0, 0);
+        compare(fx, W_GEN, "gen.out[1] alone", out2, out + ch * s2, ch * s2, 2e-5, 0, 0);
         /* z from the seed: reproducible */
         CHECK_INT(rsd_vae_generate(v, b[0].cond, NULL, N, 7, out), 0);
         CHECK_INT(rsd_vae_generate(v, b[0].cond, NULL, N, 7, out2), 0);
-        CHECK(memcmp(out, out2, N * 2 * s2 * sizeof(float)) == 0);
+        CHECK(memcmp(out, out2, N * ch * s2 * sizeof(float)) == 0);
 
         /* checkpoint with the optimizer: a resumed model takes the same next step */
         r = rsd_vae_save_mem(v, true, "{\"epoch\":3}", &ck, &ck_len);
@@ -471,7 +512,7 @@ static void test_train(const fixture *fx, const char *python) {
                 rsd_vae_losses l1 = {}, l2 = {};
                 CHECK_INT(rsd_vae_train_step(v, b[1].cond, b[1].target, b[1].eps, N, &l1), 0);
                 CHECK_INT(rsd_vae_train_step(v2, b[1].cond, b[1].target, b[1].eps, N, &l2), 0);
-                CHECK(l1.total == l2.total && l1.kl == l2.kl);
+                CHECK(l1.total == l2.total && l1.kl == l2.kl && l1.kl_active == l2.kl_active);
                 compare_models_exact(fx, "resumed step", v, v2);
         }
 
@@ -483,8 +524,8 @@ static void test_train(const fixture *fx, const char *python) {
                 CHECK_INT(r, 0);
                 if (g) {
                         CHECK_INT(rsd_vae_generate(g, b[0].cond, gz, N, 0, out), 0);
-                        float *ref = fx_f32(fx, "gen.out", N * 2 * s2);
-                        compare(fx, W_GEN, "gen.out (inference-only model)", out, ref, N * 2 * s2, 2e-5, 0, 0);
+                        float *ref = fx_f32(fx, "gen.out", N * ch * s2);
+                        compare(fx, W_GEN, "gen.out (inference-only model)", out, ref, N * ch * s2, 2e-5, 0, 0);
                         free(ref);
                         CHECK(rsd_vae_memory(g) < rsd_vae_memory(v));
                 }
@@ -526,7 +567,7 @@ static void test_train(const fixture *fx, const char *python) {
 }
 
 int main(int argc, char **argv) {
-        static const char *const names[] = { "k8_s32", "k4_s64" };
+        static const char *const names[] = { "k8_s32", "k4_s64", "cal_k4_s64" };
         if (argc < 2) {
                 fprintf(stderr, "usage: %s FIXTURE_DIR [PYTHON]\n", argv[0]);
                 return 2;
