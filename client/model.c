@@ -659,7 +659,10 @@ static void show_train(const cJSON *res) {
                  stopped && strcmp(stopped, "early_stop") == 0 ? "stopped early" : "the maximum",
                  json_int(fit, "best_epoch", 0));
         if (json_num(fit, "best_val_loss", &v))
-                kv_print(stdout, 12, "val loss", "%.6g (lambda*MSE(residual) + MSE(dropout) + beta*KL/2S^2)", v);
+                kv_print(stdout, 12, "val loss", "%.6g (%s)", v,
+                         strcmp(json_str(fit, "variant") ?: "", "thesis") == 0
+                                 ? "lambda*MSE(residual) + MSE(dropout) + beta*KL/2S^2"
+                                 : "per-pixel NLL of dropout and residual + beta*free-bits KL/S^2");
         if (json_int(fit, "resumed_from_epoch", -1) >= 0)
                 kv_print(stdout, 12, "resumed", "from the checkpoint of epoch %" PRId64,
                          json_int(fit, "resumed_from_epoch", 0));
@@ -683,6 +686,8 @@ int verb_train_start(_unused_ int argc, _unused_ char **argv) {
         if (!p)
                 return oom();
         cJSON_AddStringToObject(p, "kind", arg_kind);
+        if (arg_variant)
+                cJSON_AddStringToObject(p, "variant", arg_variant);
         if (arg_name)
                 cJSON_AddStringToObject(p, "name", arg_name);
         if (arg_label)

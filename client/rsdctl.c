@@ -50,7 +50,7 @@ const char *arg_scenes = NULL, *arg_val_scenes = NULL;
 int64_t arg_samples = -1, arg_max_pixels = -1;
 int64_t arg_max_rounds = -1;
 int64_t arg_size = -1, arg_epochs = -1, arg_patience = -1, arg_batch = -1, arg_seed = -1;
-const char *arg_kind = NULL, *arg_name = NULL, *arg_config = NULL;
+const char *arg_kind = NULL, *arg_variant = NULL, *arg_name = NULL, *arg_config = NULL;
 const char *arg_generator = NULL, *arg_out = NULL, *arg_files_format = NULL;
 int64_t arg_per_scene = -1;
 static int arg_emitter = -1;                            /* device set: -1 not given */
@@ -338,6 +338,7 @@ enum {
         ARG_PARAMS,
         ARG_GT,
         ARG_KIND,
+        ARG_VARIANT,
         ARG_SIZE,
         ARG_EPOCHS,
         ARG_PATIENCE,
@@ -492,6 +493,8 @@ static const option_def model_compare_options[] = {
 
 static const option_def train_start_options[] = {
         { "kind", 0, required_argument, ARG_KIND, "KIND", "What to train: vae (the one kind; required)" },
+        { "variant", 0, required_argument, ARG_VARIANT, "V",
+          "calibrated (default: per-pixel dropout\nprobability and noise, trained by likelihood)\nor thesis (the thesis's network and loss)" },
         { "scenes", 0, required_argument, ARG_SCENES, "ID,...", "Train and validate on these scenes (default:\nevery processed scene)" },
         { "label", 0, required_argument, ARG_LABEL, "LABEL", "Use the processed scenes with this label" },
         { "val-scenes", 0, required_argument, ARG_VAL_SCENES, "ID,...",
@@ -1451,6 +1454,9 @@ static int handle_option(int c, const char *vn) {
                 return 0;
         case ARG_KIND:
                 arg_kind = optarg;
+                return 0;
+        case ARG_VARIANT:
+                arg_variant = optarg;
                 return 0;
         case ARG_NAME:
                 arg_name = optarg;

@@ -52,7 +52,7 @@ extern const char *arg_params;                              /* model create: "na
 extern const char *arg_gt;                                  /* model fit: "proxy" or "truth" */
 extern const char *arg_scenes, *arg_val_scenes;             /* model: "ID,ID,..." */
 extern int64_t arg_size, arg_epochs, arg_patience, arg_batch, arg_seed;  /* train; -1: not given */
-extern const char *arg_kind, *arg_name, *arg_config;
+extern const char *arg_kind, *arg_variant, *arg_name, *arg_config;
 extern int64_t arg_samples, arg_max_pixels;    /* model; -1: not given */
 extern int64_t arg_max_rounds;                 /* model improve; -1: not given */
 extern const char *arg_generator, *arg_out, *arg_files_format; /* augment run */

@@ -1111,7 +1111,7 @@ static const rsd_method methods[] = {
         {"augment.close",    rsd_rpc_augment_close, {"stream"}},
         {"augment.release",  rsd_rpc_augment_release, {"stream", "release"}},
         {"train.start",      rsd_rpc_train_start,   {"kind", "name", "scenes", "label", "val_scenes", "size", "epochs",
-                                                     "patience", "batch", "seed", "samples", "val_frames", "gt",
+                                                     "patience", "batch", "seed", "samples", "val_frames", "gt", "variant",
                                                      "config"}},
 };
 

@@ -535,6 +535,7 @@ int rsd_vae_train_run(rsd_job_ctx *c) {
         cJSON_AddStringToObject(fit, "gt", gt == RSD_NOISE_GT_TRUTH ? "truth" : "proxy");
         cJSON_AddNumberToObject(fit, "train_frames", (double)train.n_frames);
         cJSON_AddNumberToObject(fit, "val_frames", (double)val.n_frames);
+        cJSON_AddStringToObject(fit, "variant", rsd_vae_variant_to_string(cfg.variant));
         cJSON_AddNumberToObject(fit, "epochs", ts.epoch);
         cJSON_AddNumberToObject(fit, "best_epoch", ts.best_epoch);
         cJSON_AddNumberToObject(fit, "best_val_loss", ts.best_val);
