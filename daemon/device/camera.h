@@ -61,6 +61,10 @@ typedef struct rsd_frame {
         int width, height;
         const uint16_t *depth;    /* width*height Z16 values, row-major; 0 = no data */
         const uint8_t *color;     /* width*height*3 RGB8 registered to depth, or NULL */
+        /* width*height Y8 left IR registered to depth (it is the depth reference imager), or
+         * NULL. The simulator fills it; the USB driver delivers NULL for now (the D435's IR
+         * stream is separate work). */
+        const uint8_t *ir;
         uint32_t flags;
 } rsd_frame;
 

@@ -879,6 +879,7 @@ static void on_depth_frame(const rsd_uvc_frame_out *f, void *user) {
                 .width = s->width, .height = s->height,
                 .depth = (const uint16_t *) (const void *) f->data,
                 .color = color,
+                .ir = NULL,     /* the IR stream is not opened yet */
         };
         s->recoveries = 0;
         c->stats.delivered++;
