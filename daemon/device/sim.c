@@ -76,6 +76,7 @@ typedef struct rsd_sim_camera {
         rsd_camera_controls controls;
         uint16_t *depth;            /* frame buffers, buf_n pixels */
         uint8_t *color;
+        uint8_t *ir;                /* Y8 left IR */
         size_t buf_n;
 } rsd_sim_camera;
 
@@ -563,6 +564,10 @@ static int sim_job_install(rsd_sim_camera *s, sim_job *j) {
                 if (!color)
                         return -ENOMEM;
                 s->color = color;
+                uint8_t *ir = realloc(s->ir, j->render->n);
+                if (!ir)
+                        return -ENOMEM;
+                s->ir = ir;
                 s->buf_n = j->render->n;
         }
         rsd_sim_render_free(s->render);
@@ -738,7 +743,7 @@ static const rsd_sim_disturbance *sim_active(const rsd_sim_camera *s, rsd_sim_di
         return NULL;
 }
 
-/* Frame k into s->depth / s->color. */
+/* Frame k into s->depth / s->color / s->ir. */
 static int sim_produce(rsd_sim_camera *s, uint64_t k, uint32_t *ret_flags) {
         const rsd_sim_disturbance *light = sim_active(s, RSD_SIM_DISTURB_LIGHTING, k);
         const rsd_sim_disturbance *motion = sim_active(s, RSD_SIM_DISTURB_MOTION, k);
@@ -752,6 +757,9 @@ static int sim_produce(rsd_sim_camera *s, uint64_t k, uint32_t *ret_flags) {
         }
         /* with the alt truth the built-in pass makes only the colour */
         rsd_sim_synthesize(s->render, &s->opt.effects, seed, gain, s->alt_plan ? NULL : s->depth, s->color);
+        /* the IR is an observation of the render whichever truth makes the depth: with the
+         * alt or library truth too it comes from the render, not from their dropout maps */
+        rsd_sim_synthesize_ir(s->render, &s->opt.effects.ir, seed, gain, s->ir);
         if (s->alt_plan) {
                 int r = rsd_sim_alt_plan_draw(s->alt_plan, seed, 0, s->render->view.height, s->depth);
                 if (r < 0)
@@ -790,6 +798,7 @@ static int sim_produce(rsd_sim_camera *s, uint64_t k, uint32_t *ret_flags) {
                         if (r < 0)
                                 return r;
                         rsd_sim_synthesize(part, &s->opt.effects, rsd_hash64(seed ^ 0x3071ull), gain, s->depth, s->color);
+                        rsd_sim_synthesize_ir(part, &s->opt.effects.ir, rsd_hash64(seed ^ 0x3071ull), gain, s->ir);
                         /* behind a foreground object the sphere changes nothing: not disturbed */
                         if (r > 0)
                                 flags |= RSD_FRAME_FLAG_DISTURBED;
@@ -800,7 +809,7 @@ static int sim_produce(rsd_sim_camera *s, uint64_t k, uint32_t *ret_flags) {
 }
 
 /* A frame is synthesised on the threadpool, not the loop: at 848x480 the noise and colour
- * of one frame take ~15 ms, half the loop's time at 30 fps (a real camera costs the loop
+ * of one frame take ~15 ms (the IR ~2 ms more), half the loop's time at 30 fps (a real camera costs the loop
  * almost nothing). It writes s->depth/s->color, which nothing else touches meanwhile. */
 struct sim_frame_job {
         uv_work_t req;
@@ -850,6 +859,7 @@ static void sim_frame_done(uv_work_t *req, int status) {
                         .height = s->mode.height,
                         .depth = s->depth,
                         .color = s->color,
+                        .ir = s->ir,
                         .flags = flags,
                 };
                 if (s->cam.cb.on_frame)
@@ -930,6 +940,7 @@ static void sim_free(rsd_sim_camera *s) {
         rsd_sim_scene_free(s->scene);
         free(s->depth);
         free(s->color);
+        free(s->ir);
         free(s);
 }
 

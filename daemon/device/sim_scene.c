@@ -716,6 +716,33 @@ void rsd_sim_effects_init(rsd_sim_effects *e) {
                 .color_noise_read_dn = 1.0,
                 .color_noise_shot = 0.06,
         };
+        rsd_sim_ir_params_init(&e->ir);
+}
+
+void rsd_sim_ir_params_init(rsd_sim_ir_params *p) {
+        *p = (rsd_sim_ir_params) {
+                .ambient_dn = 120,
+                .projector_dn = 220,
+                .specular_dn = 3000,
+                .specular_n = 20,
+                .read_dn = 1.5,
+                .shot = 0.1,
+        };
+}
+
+double rsd_sim_ir_clean_dn(const rsd_sim_ir_params *p, double ir_albedo, double cos_inc, double z,
+                           double gloss, double gain) {
+        double c = RSD_CLAMP(cos_inc, 0.0, 1.0), v;
+
+        if (!(z > 0))
+                return 0;
+        /* diffuse: room light, and the projector's pattern falling off as 1/z² */
+        v = ir_albedo * (p->ambient_dn * gain + p->projector_dn * c / RSD_MAX(z * z, 1e-6));
+        /* the projector's specular return: projector and imager are ~1 cm apart, so the
+         * mirror direction points back into the imager where the surface faces the camera */
+        if (gloss > 0 && p->specular_dn > 0)
+                v += gloss * p->specular_dn * pow(c, p->specular_n);
+        return v;
 }
 
 void rsd_sim_effects_init_minimal(rsd_sim_effects *e) {
@@ -1440,6 +1467,45 @@ static void synth_color(const rsd_sim_render *r, const rsd_sim_effects *e, uint6
                         bits >>= 16;
                         x += (nz + 32768) >> 16;
                         dst[k] = (uint8_t) RSD_CLAMP(x, 0, 255);
+                }
+        }
+}
+
+void rsd_sim_synthesize_ir(const rsd_sim_render *r, const rsd_sim_ir_params *p, uint64_t frame_seed,
+                           double gain, uint8_t *ir) {
+        const rsd_sim_view *v = &r->view;
+        /* the diffuse part per pixel without pow() (the lobe only on glossy pixels), the
+         * noise from the q8 Gaussian table as for colour: ~2 ms at 848x480 */
+        double amb = p->ambient_dn * gain, proj = p->projector_dn;
+        int32_t sig[256];
+        rsd_rng rng;
+
+        tables_init();
+        for (int x = 0; x < 256; x++)
+                sig[x] = (int32_t) lrint(256.0 * sqrt(p->read_dn * p->read_dn + RSD_MAX(p->shot, 0.0) * x));
+        rsd_rng_seed(&rng, rsd_hash64(frame_seed ^ 0x1f4a3ull));
+        for (int row = 0; row < r->rect.h; row++) {
+                size_t base = (size_t) row * r->rect.w;
+                uint8_t *dst = ir + (size_t) (r->rect.y + row) * v->width + r->rect.x;
+                uint64_t bits = 0;
+
+                for (int col = 0; col < r->rect.w; col++) {
+                        size_t i = base + col;
+                        double z = r->z[i], c = r->cos_inc[i], dn = 0;
+
+                        if ((col & 3) == 0)
+                                bits = rsd_rng_next(&rng);
+                        if (z > 0) {
+                                dn = r->ir[i] * (amb + proj * c / RSD_MAX(z * z, 1e-6));
+                                if (r->gloss[i] > 0)
+                                        dn = rsd_sim_ir_clean_dn(p, r->ir[i], c, z, r->gloss[i], gain);
+                        }
+                        /* far above full scale the noise cannot bring it back: skip the table */
+                        int x = dn >= 1023 ? 1023 : (int) (dn + 0.5);
+                        int32_t nz = (int32_t) gauss_q8[bits & 0xffff] * sig[RSD_MIN(x, 255)];
+                        bits >>= 16;
+                        x += (nz + 32768) >> 16;
+                        dst[col] = (uint8_t) RSD_CLAMP(x, 0, 255);
                 }
         }
 }

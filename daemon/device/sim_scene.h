@@ -117,6 +117,30 @@ void rsd_sim_motion_sphere(const rsd_sim_view *v, double progress, rsd_sim_spher
 
 /* ---- Effects ----------------------------------------------------------------------- */
 
+/* The left IR image (rsd_sim_synthesize_ir): one observation of the same render the depth
+ * comes from, 8-bit, with the emitter on. For a pixel of NIR albedo a, |cos θ| c, depth z:
+ *   DN = clamp(ambient·a·gain + projector·a·c/(z/1 m)² + gloss·specular·c^n + noise, 0, 255),
+ * noise N(0, read² + shot·DN_clean) per pixel and frame. gain is the room-light gain of the
+ * frame (lighting disturbances dim the room, not the projector). */
+typedef struct rsd_sim_ir_params {
+        double ambient_dn;         /* 120: room NIR alone puts a white wall near half scale */
+        double projector_dn;       /* 220: a white surface facing the projector at 1 m; 1/z² from it.
+                                    * With ambient, albedo 0.5 at 1–2 m gives ~85–160 DN. The
+                                    * exposure is fixed (no auto-exposure): matte NIR albedo
+                                    * >= 0.7 closer than ~1 m reaches full scale too */
+        double specular_dn;        /* 3000: the mirror return of the projector (next to the imager)
+                                    * off a gloss-1 surface facing the camera: far above full scale,
+                                    * so glossy surfaces within ~25–35° of facing saturate */
+        double specular_n;         /* 20: lobe width, the same as the specular dropout's k */
+        double read_dn;            /* 1.5: read noise of the global-shutter imager, DN */
+        double shot;               /* 0.1 DN per DN: shot noise variance at ~10 e⁻ per DN */
+} rsd_sim_ir_params;
+
+void rsd_sim_ir_params_init(rsd_sim_ir_params *p);      /* the defaults above */
+/* The noise-free, unclamped DN of one pixel (z <= 0: nothing there, 0). */
+double rsd_sim_ir_clean_dn(const rsd_sim_ir_params *p, double ir_albedo, double cos_inc, double z,
+                           double gloss, double gain);
+
 /* Named parameters of the noise effects (design note effects.md §2: <effect>_<param>).
  * Dropout hazards combine as p = 1 − Π(1 − p_k); disparity noise adds in quadrature. */
 typedef struct rsd_sim_effects {
@@ -146,6 +170,7 @@ typedef struct rsd_sim_effects {
         /* colour sensor noise, DN on RGB8: σ = √(read² + shot·value) */
         double color_noise_read_dn;        /* 1.0 */
         double color_noise_shot;           /* 0.06 */
+        rsd_sim_ir_params ir;              /* the IR image, rsd_sim_ir_params_init */
 } rsd_sim_effects;
 
 void rsd_sim_effects_init(rsd_sim_effects *e);            /* the defaults above */
@@ -229,6 +254,13 @@ void rsd_sim_sphere_rect(const rsd_sim_view *v, const rsd_sim_sphere *sp, rsd_si
  * for the same render, effects and frame_seed. */
 void rsd_sim_synthesize(const rsd_sim_render *r, const rsd_sim_effects *e, uint64_t frame_seed,
                         double color_gain, uint16_t *depth, uint8_t *color);
+
+/* Per-frame pass of the left IR: Y8 into the full-view buffer ir (width·height), writing
+ * only r->rect (geometry pass done; the effects pass is not needed). gain as color_gain.
+ * Byte-identical for the same render, parameters and frame_seed; its stream is independent
+ * of the depth and colour streams of the same frame_seed. */
+void rsd_sim_synthesize_ir(const rsd_sim_render *r, const rsd_sim_ir_params *p, uint64_t frame_seed,
+                           double gain, uint8_t *ir);
 
 /* Fast N(0,1) (256-layer ziggurat) on the rsd_rng stream, exposed for tests. */
 double rsd_sim_gauss(rsd_rng *rng);

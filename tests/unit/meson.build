@@ -5,6 +5,7 @@ unit_tests = {
   'store' : ['test_store.c'],
   'sim' : ['test_sim.c'],
   'sim_alt' : ['test_sim_alt.c'],
+  'sim_ir' : ['test_sim_ir.c'],
   'consolidate' : ['test_consolidate.c'],
   'noise_effects' : ['test_noise_effects.c'],
   'noise_features' : ['test_noise_features.c'],
