@@ -36,8 +36,9 @@ typedef struct encode_job {
         int width, height;
         uint16_t *depth;
         uint8_t *color;
-        uint8_t *depth_png, *color_png;
-        size_t depth_len, color_len;
+        uint8_t *ir;                    /* Y8, or NULL */
+        uint8_t *depth_png, *color_png, *ir_png;
+        size_t depth_len, color_len, ir_len;
         int err;
 } encode_job;
 
@@ -79,8 +80,10 @@ static void job_free(encode_job *j) {
                 return;
         free(j->depth);
         free(j->color);
+        free(j->ir);
         free(j->depth_png);
         free(j->color_png);
+        free(j->ir_png);
         free(j);
 }
 
@@ -196,6 +199,8 @@ static void encode_work(uv_work_t *w) {
         if (j->err == 0 && j->color)
                 j->err = rsd_png_encode_rgb8(j->color, j->width, j->height, PNG_LEVEL, &j->color_png,
                                              &j->color_len);
+        if (j->err == 0 && j->ir)
+                j->err = rsd_png_encode_gray8(j->ir, j->width, j->height, PNG_LEVEL, &j->ir_png, &j->ir_len);
 }
 
 static void store_ready(rsd_recorder *r);
@@ -232,6 +237,7 @@ static void store_ready(rsd_recorder *r) {
                                 .index = j->index, .sequence = j->sequence, .timestamp_ms = j->timestamp_ms,
                                 .depth_png = j->depth_png, .depth_len = j->depth_len,
                                 .color_png = j->color_png, .color_len = j->color_len,
+                                .ir_png = j->ir_png, .ir_len = j->ir_len,
                                 .flags = j->flags, .motion_preview = j->motion,
                         };
                         int k = rsd_store_frame_add(r->d->store, r->scene_id, &f, j->flagged);
@@ -337,8 +343,9 @@ static void recorder_take_frame(rsd_recorder *r, const rsd_frame *f) {
         if (j) {
                 j->depth = malloc(npx * 2);
                 j->color = f->color ? malloc(npx * 3) : NULL;
+                j->ir = f->ir ? malloc(npx) : NULL;
         }
-        if (!j || !j->depth || (f->color && !j->color)) {
+        if (!j || !j->depth || (f->color && !j->color) || (f->ir && !j->ir)) {
                 job_free(j);
                 r->dropped++;
                 log_warning("scene %lld: out of memory, frame dropped", (long long)r->scene_id);
@@ -347,6 +354,8 @@ static void recorder_take_frame(rsd_recorder *r, const rsd_frame *f) {
         memcpy(j->depth, f->depth, npx * 2);
         if (f->color)
                 memcpy(j->color, f->color, npx * 3);
+        if (f->ir)
+                memcpy(j->ir, f->ir, npx);
         j->rec = r;
         j->index = r->accepted++;
         j->sequence = f->sequence;

@@ -322,7 +322,7 @@ int rsd_store_frame_add(rsd_store *s, int64_t scene_id, const rsd_stored_frame *
         sqlite3_stmt *st = NULL;
         int rc = sqlite3_prepare_v2(s->db,
                 "INSERT INTO frames (scene_id, idx, sequence, timestamp_ms, depth_png, color_png, flags, "
-                "motion_preview) VALUES (?1,?2,?3,?4,?5,?6,?7,?8)", -1, &st, NULL);
+                "motion_preview, ir_png) VALUES (?1,?2,?3,?4,?5,?6,?7,?8,?9)", -1, &st, NULL);
         if (rc != SQLITE_OK)
                 goto fail;
         sqlite3_bind_int64(st, 1, scene_id);
@@ -339,6 +339,10 @@ int rsd_store_frame_add(rsd_store *s, int64_t scene_id, const rsd_stored_frame *
                 sqlite3_bind_double(st, 8, f->motion_preview);
         else
                 sqlite3_bind_null(st, 8);
+        if (f->ir_png)
+                sqlite3_bind_blob64(st, 9, f->ir_png, f->ir_len, SQLITE_STATIC);
+        else
+                sqlite3_bind_null(st, 9);
         rc = sqlite3_step(st);
         sqlite3_finalize(st);
         st = NULL;
@@ -351,7 +355,7 @@ int rsd_store_frame_add(rsd_store *s, int64_t scene_id, const rsd_stored_frame *
                 goto fail;
         sqlite3_bind_int64(st, 1, scene_id);
         sqlite3_bind_int(st, 2, flagged ? 1 : 0);
-        sqlite3_bind_int64(st, 3, (int64_t)(f->depth_len + f->color_len));
+        sqlite3_bind_int64(st, 3, (int64_t)(f->depth_len + f->color_len + (f->ir_png ? f->ir_len : 0)));
         rc = sqlite3_step(st);
         sqlite3_finalize(st);
         st = NULL;
@@ -595,7 +599,7 @@ int rsd_store_frame_get(rsd_store *s, int64_t scene_id, int index, rsd_frame_blo
         s->errbuf[0] = 0;
         memset(ret, 0, sizeof(*ret));
         sqlite3_stmt *st;
-        int rc = sqlite3_prepare_v2(s->db, "SELECT idx, timestamp_ms, flags, depth_png, color_png "
+        int rc = sqlite3_prepare_v2(s->db, "SELECT idx, timestamp_ms, flags, depth_png, color_png, ir_png "
                                     "FROM frames WHERE scene_id = ?1 AND idx = ?2", -1, &st, NULL);
         if (rc != SQLITE_OK)
                 return rsd_store_errno(rc);
@@ -610,6 +614,8 @@ int rsd_store_frame_get(rsd_store *s, int64_t scene_id, int index, rsd_frame_blo
                 r = dup_blob(st, 3, &ret->depth_png, &ret->depth_len);
                 if (r == 0)
                         r = dup_blob(st, 4, &ret->color_png, &ret->color_len);
+                if (r == 0)
+                        r = dup_blob(st, 5, &ret->ir_png, &ret->ir_len);
         } else
                 r = rc == SQLITE_DONE ? -ENOENT : rsd_store_errno(rc);
         sqlite3_finalize(st);
@@ -621,7 +627,8 @@ int rsd_store_frame_get(rsd_store *s, int64_t scene_id, int index, rsd_frame_blo
 void rsd_frame_blobs_free(rsd_frame_blobs *b) {
         free(b->depth_png);
         free(b->color_png);
-        b->depth_png = b->color_png = NULL;
+        free(b->ir_png);
+        b->depth_png = b->color_png = b->ir_png = NULL;
 }
 
 int rsd_store_scene_frames_json(rsd_store *s, int64_t scene_id, cJSON **ret) {

@@ -59,6 +59,7 @@ typedef struct rsd_stored_frame {
         double timestamp_ms;
         const void *depth_png; size_t depth_len;
         const void *color_png; size_t color_len;
+        const void *ir_png; size_t ir_len;      /* Y8 left IR, or NULL */
         uint32_t flags;
         double motion_preview;   /* < 0: none */
 } rsd_stored_frame;
@@ -89,6 +90,7 @@ typedef struct rsd_frame_blobs {
         uint32_t flags;
         void *depth_png; size_t depth_len;
         void *color_png; size_t color_len;
+        void *ir_png; size_t ir_len;            /* NULL: the frame has no IR */
 } rsd_frame_blobs;
 int rsd_store_frame_get(rsd_store *s, int64_t scene_id, int index, rsd_frame_blobs *ret);
 void rsd_frame_blobs_free(rsd_frame_blobs *b);

@@ -92,6 +92,32 @@ static void test_migrations(void) {
         /* and a good list still opens it */
         CHECK_INT(rsd_store_open(p2, rsd_migrations, rsd_migrations_count, &s, &err), 0);
         rsd_store_close(s);
+
+        /* a database made before migration 6 (IR) upgrades: its frames keep working, with
+         * no IR */
+        char *p3 = db_path("pre-ir.db");
+        CHECK(rsd_migrations_count >= 6 && rsd_migrations[5].version == 6);
+        CHECK_INT(rsd_store_open(p3, rsd_migrations, 5, &s, &err), 0);
+        CHECK_INT(rsd_store_schema_version(s), 5);
+        rsd_store_close(s);
+        CHECK_INT(exec_sql(p3, "INSERT INTO cameras (id, serial, model, driver, baseline_m, depth_scale, first_seen, last_seen) "
+                               "VALUES (1, 'S', 'D435', 'sim', 0.05, 0.001, 'x', 'x');"
+                               "INSERT INTO scenes (id, camera_id, width, height, fps, fx, fy, cx, cy, baseline_m, depth_scale, "
+                               "frames_requested, created_at) VALUES (1, 1, 4, 2, 30, 1, 1, 2, 1, 0.05, 0.001, 1, 'x');"
+                               "INSERT INTO frames (scene_id, idx, sequence, timestamp_ms, depth_png, color_png) "
+                               "VALUES (1, 0, 0, 33.3, x'0102', x'03');"), SQLITE_OK);
+        CHECK_INT(rsd_store_open(p3, rsd_migrations, rsd_migrations_count, &s, &err), 0);
+        CHECK_INT(rsd_store_schema_version(s), rsd_migrations_count);
+        rsd_frame_blobs fb;
+        CHECK_INT(rsd_store_frame_get(s, 1, 0, &fb), 0);
+        CHECK_INT(fb.depth_len, 2);
+        CHECK_INT(fb.color_len, 1);
+        CHECK(fb.ir_png == NULL && fb.ir_len == 0);
+        rsd_frame_blobs_free(&fb);
+        rsd_store_close(s);
+        CHECK_INT(query_int(p3, "SELECT count(*) FROM pragma_table_info('frames') WHERE name = 'ir_png'"), 1);
+        CHECK_INT(query_int(p3, "SELECT count(*) FROM pragma_table_info('scene_gt') WHERE name = 'ir_median'"), 1);
+        CHECK_INT(query_int(p3, "SELECT count(*) FROM frames WHERE ir_png IS NULL"), 1);
 }
 
 static void test_scenes_and_recovery(void) {
@@ -134,6 +160,16 @@ static void test_scenes_and_recovery(void) {
         CHECK_INT(rsd_store_frame_get(s, a, 1, &fb), 0);
         CHECK_INT(fb.depth_len, 10);
         CHECK(memcmp(fb.depth_png, blob, 10) == 0);
+        CHECK(fb.ir_png == NULL);
+        rsd_frame_blobs_free(&fb);
+        /* a frame with IR: stored, counted in the bytes, read back */
+        uint8_t irb[4] = {9, 8, 7, 6};
+        f.index = 2;
+        f.ir_png = irb;
+        f.ir_len = 4;
+        CHECK_INT(rsd_store_frame_add(s, a, &f, false), 0);
+        CHECK_INT(rsd_store_frame_get(s, a, 2, &fb), 0);
+        CHECK(fb.ir_len == 4 && fb.ir_png && memcmp(fb.ir_png, irb, 4) == 0);
         rsd_frame_blobs_free(&fb);
         CHECK_INT(rsd_store_frame_get(s, a, 7, &fb), -ENOENT);
 
