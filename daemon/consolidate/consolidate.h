@@ -204,6 +204,10 @@ void rsd_consolidate_result_free(rsd_consolidate_result *r);
 int rsd_color_median(const uint8_t *const *frames, int n, int width, int height, int threads,
                      uint8_t *ret_median, uint16_t *ret_median2);
 
+/* The same median for n >= 1 single-channel 8-bit frames (the left IR), width·height, rounded
+ * half up. Not a consolidation step: the IR plays no part in keeping frames. */
+int rsd_gray_median(const uint8_t *const *frames, int n, int width, int height, int threads, uint8_t *ret_median);
+
 /* Step 2. Scores n frames against median2 (from rsd_color_median) and decides with
  * p->motion_threshold and p->motion_max_fraction; fills ret_scores[n] (noise zeroed). */
 int rsd_motion_scores(const uint8_t *const *frames, int n, int width, int height,

@@ -549,8 +549,9 @@ int rsd_depth_median(const uint16_t *const *frames, int n, int width, int height
         return median_run(median_worker, &proto, npx, threads);
 }
 
-int rsd_color_median(const uint8_t *const *frames, int n, int width, int height, int threads,
-                     uint8_t *ret_median, uint16_t *ret_median2) {
+/* The median of n uint8 frames of `per_px` interleaved channels, element by element. */
+static int bytes_median(const uint8_t *const *frames, int n, int width, int height, int per_px, int threads,
+                        uint8_t *ret_median, uint16_t *ret_median2) {
         int r;
 
         if (!frames || !ret_median || n < 1 || n > RSD_CONSOLIDATE_MAX_FRAMES)
@@ -562,7 +563,7 @@ int rsd_color_median(const uint8_t *const *frames, int n, int width, int height,
                 if (!frames[f])
                         return -EINVAL;
 
-        /* Channels are independent: treat the packed frame as 3·w·h elements. */
+        /* Channels are independent: treat the packed frame as per_px·w·h elements. */
         median_job proto = {
                 .frames = (const void *const *)frames,
                 .n = n,
@@ -570,9 +571,19 @@ int rsd_color_median(const uint8_t *const *frames, int n, int width, int height,
                 .out_u8 = ret_median,
                 .out_sum2 = ret_median2,
         };
+        size_t total = (size_t)width * height * per_px;
 #if MEDIAN_SIMD
         if (n <= 255)
-                return median_run(median_worker_u8, &proto, (size_t)width * height * 3, threads);
+                return median_run(median_worker_u8, &proto, total, threads);
 #endif
-        return median_run(median_worker, &proto, (size_t)width * height * 3, threads);
+        return median_run(median_worker, &proto, total, threads);
+}
+
+int rsd_color_median(const uint8_t *const *frames, int n, int width, int height, int threads,
+                     uint8_t *ret_median, uint16_t *ret_median2) {
+        return bytes_median(frames, n, width, height, 3, threads, ret_median, ret_median2);
+}
+
+int rsd_gray_median(const uint8_t *const *frames, int n, int width, int height, int threads, uint8_t *ret_median) {
+        return bytes_median(frames, n, width, height, 1, threads, ret_median, NULL);
 }

@@ -462,8 +462,9 @@ static bool sim_render_ready(const rsd_sim_camera *s, uint32_t idx, const rsd_ca
 
 /* The features the library effects read, from the clean render: the same code and
  * conversion the fitter applies to a proxy GT, so truth and model see the same inputs. No IR
- * plane (the recorder stores depth and colour): low_albedo_dropout reads luma, as it does on
- * recorded scenes. */
+ * plane: recorded scenes now carry an IR median, but the fitter's scene features
+ * (daemon/model/dataset.c) do not read it yet, so low_albedo_dropout reads luma there; the
+ * truth must too. When the fitter sets .ir, set it here as well (from the clean render). */
 static int sim_noise_features(sim_job *j) {
         const rsd_sim_render *r = j->render;
         size_t n = (size_t) r->view.width * (size_t) r->view.height;

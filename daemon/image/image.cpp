@@ -83,6 +83,35 @@ extern "C" int rsd_png_decode(const uint8_t *buf, size_t len, int *ret_width, in
         return rsd_image_decode(buf, len, ret_width, ret_height, ret_channels, ret_bits, ret);
 }
 
+extern "C" int rsd_png_decode_gray8(const uint8_t *buf, size_t len, int *ret_width, int *ret_height,
+                                    uint8_t **ret) {
+        static const uint8_t sig[8] = {0x89, 'P', 'N', 'G', '\r', '\n', 0x1a, '\n'};
+        if (!buf || len < 8 || len > (size_t)INT32_MAX || std::memcmp(buf, sig, 8) != 0)
+                return -EBADMSG;
+        try {
+                cv::Mat in(1, (int)len, CV_8UC1, const_cast<uint8_t *>(buf));
+                cv::Mat m = cv::imdecode(in, cv::IMREAD_UNCHANGED);
+                // strict: converting another layout would hide a wrong blob behind plausible grey
+                if (m.empty() || m.type() != CV_8UC1)
+                        return -EBADMSG;
+                if (!m.isContinuous())
+                        m = m.clone();
+                size_t n = m.total();
+                uint8_t *p = static_cast<uint8_t *>(std::malloc(n ? n : 1));
+                if (!p)
+                        return -ENOMEM;
+                std::memcpy(p, m.data, n);
+                *ret_width = m.cols;
+                *ret_height = m.rows;
+                *ret = p;
+                return 0;
+        } catch (const cv::Exception &) {
+                return -EBADMSG;
+        } catch (const std::bad_alloc &) {
+                return -ENOMEM;
+        }
+}
+
 extern "C" int rsd_image_decode(const uint8_t *buf, size_t len, int *ret_width, int *ret_height,
                                 int *ret_channels, int *ret_bits, void **ret) {
         if (!buf || len < 8 || len > (size_t)INT32_MAX)

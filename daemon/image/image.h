@@ -25,6 +25,10 @@ int rsd_png_encode_rgb8(const uint8_t *rgb, int width, int height, int level,
 int rsd_png_decode(const uint8_t *buf, size_t len, int *ret_width, int *ret_height,
                    int *ret_channels, int *ret_bits, void **ret);
 
+/* Decode an 8-bit single-channel PNG (the left IR) into a malloc'd width·height buffer.
+ * -EBADMSG when the data is not a PNG of exactly that layout (no conversion). */
+int rsd_png_decode_gray8(const uint8_t *buf, size_t len, int *ret_width, int *ret_height, uint8_t **ret);
+
 /* The same for any format OpenCV reads (PNG, JPEG, ...). */
 int rsd_image_decode(const uint8_t *buf, size_t len, int *ret_width, int *ret_height,
                      int *ret_channels, int *ret_bits, void **ret);

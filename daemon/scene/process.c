@@ -34,6 +34,7 @@ void rsd_scene_gt_free(rsd_scene_gt *g) {
         free(g->pixel_class);
         free(g->closed_mask);
         free(g->color_median_png);
+        free(g->ir_median_png);
         cJSON_Delete(g->summary);
         cJSON_Delete(g->params);
         memset(g, 0, sizeof(*g));
@@ -43,7 +44,7 @@ int rsd_scene_gt_load(rsd_store *s, int64_t scene_id, rsd_scene_gt *g) {
         memset(g, 0, sizeof(*g));
         sqlite3_stmt *st;
         int rc = sqlite3_prepare_v2(rsd_store_db(s), "SELECT width, height, proxy_gt, median, valid_count, "
-                                    "pixel_class, closed_mask, color_median, summary, params FROM scene_gt "
+                                    "pixel_class, closed_mask, color_median, summary, params, ir_median FROM scene_gt "
                                     "WHERE scene_id = ?1", -1, &st, NULL);
         if (rc != SQLITE_OK)
                 return rsd_store_fail(s, rc);
@@ -67,6 +68,11 @@ int rsd_scene_gt_load(rsd_store *s, int64_t scene_id, rsd_scene_gt *g) {
         if (sqlite3_column_type(st, 7) != SQLITE_NULL) {
                 g->color_median_len = (size_t)sqlite3_column_bytes(st, 7);
                 if ((r = blob_copy(st, 7, 0, &g->color_median_png)) < 0)
+                        goto out;
+        }
+        if (sqlite3_column_type(st, 10) != SQLITE_NULL) {
+                g->ir_median_len = (size_t)sqlite3_column_bytes(st, 10);
+                if ((r = blob_copy(st, 10, 0, &g->ir_median_png)) < 0)
                         goto out;
         }
         g->summary = cJSON_Parse((const char *)sqlite3_column_text(st, 8));
@@ -112,10 +118,26 @@ int rsd_scene_truth_load(rsd_store *s, int64_t scene_id, int *ret_w, int *ret_h,
         return r;
 }
 
-/* Decodes blobs already read: depth must be 16-bit grey, colour RGB8, both width×height. */
-static int blobs_decode(const rsd_frame_blobs *b, int width, int height, uint16_t **ret_depth, uint8_t **ret_color) {
+static int ir_decode(const rsd_frame_blobs *b, int width, int height, uint8_t **ret_ir) {
+        int w, h;
+        uint8_t *ir = NULL;
+        int k = rsd_png_decode_gray8(b->ir_png, b->ir_len, &w, &h, &ir);
+        if (k == 0 && (w != width || h != height)) {
+                free(ir);
+                k = -EBADMSG;
+        }
+        if (k == 0)
+                *ret_ir = ir;
+        return k;
+}
+
+/* Decodes blobs already read: depth must be 16-bit grey, colour RGB8, IR Y8, all width×height.
+ * ret_ir may be NULL (IR not wanted); *ret_ir is NULL when the frame has none. */
+static int blobs_decode(const rsd_frame_blobs *b, int width, int height, uint16_t **ret_depth, uint8_t **ret_color,
+                        uint8_t **ret_ir) {
         int w, h, ch, bits;
         void *depth = NULL, *color = NULL;
+        uint8_t *ir = NULL;
         int k = rsd_png_decode(b->depth_png, b->depth_len, &w, &h, &ch, &bits, &depth);
         if (k == 0 && (w != width || h != height || ch != 1 || bits != 16))
                 k = -EBADMSG;
@@ -124,6 +146,8 @@ static int blobs_decode(const rsd_frame_blobs *b, int width, int height, uint16_
                 if (k == 0 && (w != width || h != height || ch != 3 || bits != 8))
                         k = -EBADMSG;
         }
+        if (k == 0 && ret_ir && b->ir_png)
+                k = ir_decode(b, width, height, &ir);
         if (k < 0) {
                 free(depth);
                 free(color);
@@ -131,6 +155,8 @@ static int blobs_decode(const rsd_frame_blobs *b, int width, int height, uint16_
         }
         *ret_depth = depth;
         *ret_color = color;
+        if (ret_ir)
+                *ret_ir = ir;
         return 0;
 }
 
@@ -140,7 +166,18 @@ int rsd_scene_frame_decode(rsd_store *s, int64_t scene_id, int index, int width,
         int k = rsd_store_frame_get(s, scene_id, index, &b);
         if (k < 0)
                 return k;
-        k = blobs_decode(&b, width, height, ret_depth, ret_color);
+        k = blobs_decode(&b, width, height, ret_depth, ret_color, NULL);
+        rsd_frame_blobs_free(&b);
+        return k;
+}
+
+int rsd_scene_frame_decode_ir(rsd_store *s, int64_t scene_id, int index, int width, int height,
+                              uint8_t **ret_ir) {
+        rsd_frame_blobs b;
+        int k = rsd_store_frame_get(s, scene_id, index, &b);
+        if (k < 0)
+                return k;
+        k = b.ir_png ? ir_decode(&b, width, height, ret_ir) : -ENODATA;
         rsd_frame_blobs_free(&b);
         return k;
 }
@@ -154,6 +191,7 @@ typedef struct decode_batch {
         int n, width, height, first;
         uint16_t **depth;
         uint8_t **color;
+        uint8_t **ir;
         int err[DECODE_BATCH];
 } decode_batch;
 
@@ -167,13 +205,13 @@ static void decode_half_run(void *arg) {
         decode_batch *d = h->batch;
         for (int i = h->start; i < d->n; i += 2)
                 d->err[i] = blobs_decode(&d->b[i], d->width, d->height, &d->depth[d->first + i],
-                                         &d->color[d->first + i]);
+                                         &d->color[d->first + i], &d->ir[d->first + i]);
 }
 
-/* Reads and decodes frames [first, first + n) into depth[]/color[]; the index of a frame
- * that failed in *ret_bad. */
+/* Reads and decodes frames [first, first + n) into depth[]/color[]/ir[]; the index of a
+ * frame that failed in *ret_bad. */
 static int decode_frames(rsd_store *s, int64_t id, int first, int n, int width, int height, uint16_t **depth,
-                         uint8_t **color, int *ret_bad) {
+                         uint8_t **color, uint8_t **ir, int *ret_bad) {
         decode_batch *d = calloc(1, sizeof(*d));
         if (!d)
                 return -ENOMEM;
@@ -183,6 +221,7 @@ static int decode_frames(rsd_store *s, int64_t id, int first, int n, int width, 
         d->first = first;
         d->depth = depth;
         d->color = color;
+        d->ir = ir;
         int k = 0;
         for (int i = 0; i < n && k == 0; i++)
                 if ((k = rsd_store_frame_get(s, id, first + i, &d->b[i])) < 0) {
@@ -213,7 +252,7 @@ static int decode_frames(rsd_store *s, int64_t id, int first, int n, int width, 
 /* ---- the process job ---- */
 
 typedef struct scene_meta {
-        int width, height, n_frames;
+        int width, height, n_frames, n_ir;     /* n_ir: frames with an IR image */
         double depth_scale;
         char state[16];
 } scene_meta;
@@ -221,7 +260,9 @@ typedef struct scene_meta {
 static int load_meta(rsd_store *s, int64_t id, scene_meta *m) {
         sqlite3_stmt *st;
         int rc = sqlite3_prepare_v2(rsd_store_db(s), "SELECT width, height, depth_scale, state, "
-                                    "(SELECT count(*) FROM frames WHERE scene_id = ?1) FROM scenes WHERE id = ?1",
+                                    "(SELECT count(*) FROM frames WHERE scene_id = ?1), "
+                                    "(SELECT count(*) FROM frames WHERE scene_id = ?1 AND ir_png IS NOT NULL) "
+                                    "FROM scenes WHERE id = ?1",
                                     -1, &st, NULL);
         if (rc != SQLITE_OK)
                 return rsd_store_fail(s, rc);
@@ -234,6 +275,7 @@ static int load_meta(rsd_store *s, int64_t id, scene_meta *m) {
                 m->depth_scale = sqlite3_column_double(st, 2);
                 snprintf(m->state, sizeof(m->state), "%s", (const char *)sqlite3_column_text(st, 3));
                 m->n_frames = sqlite3_column_int(st, 4);
+                m->n_ir = sqlite3_column_int(st, 5);
         }
         sqlite3_finalize(st);
         return r;
@@ -279,13 +321,15 @@ static cJSON *params_json(const rsd_consolidate_params *p, int max_frames) {
 
 static int save_result(rsd_store *s, int64_t id, const scene_meta *m, const rsd_consolidate_result *res,
                        const rsd_consolidate_params *p, int max_frames, const char *state, const char *reason,
-                       cJSON *summary) {
+                       cJSON *summary, const uint8_t *ir_median) {
         size_t n = (size_t)m->width * m->height;
-        uint8_t *color_png = NULL;
-        size_t color_len = 0;
+        uint8_t *color_png = NULL, *ir_png = NULL;
+        size_t color_len = 0, ir_len = 0;
         if (res->color_median &&
             rsd_png_encode_rgb8(res->color_median, m->width, m->height, 1, &color_png, &color_len) < 0)
                 color_png = NULL;
+        if (ir_median && rsd_png_encode_gray8(ir_median, m->width, m->height, 1, &ir_png, &ir_len) < 0)
+                ir_png = NULL;   /* as for colour: the GT stands without it */
         char now[32];
         rsd_format_iso8601(rsd_wall_time(), now, sizeof(now));
         char *params_text = NULL, *summary_text = cJSON_PrintUnformatted(summary);
@@ -349,7 +393,8 @@ static int save_result(rsd_store *s, int64_t id, const scene_meta *m, const rsd_
         if (res->complete) {
                 rc = sqlite3_prepare_v2(db, "INSERT OR REPLACE INTO scene_gt (scene_id, width, height, proxy_gt, "
                                         "median, valid_count, pixel_class, closed_mask, color_median, params, "
-                                        "summary, processed_at) VALUES (?1,?2,?3,?4,?5,?6,?7,?8,?9,?10,?11,?12)",
+                                        "summary, processed_at, ir_median) "
+                                        "VALUES (?1,?2,?3,?4,?5,?6,?7,?8,?9,?10,?11,?12,?13)",
                                         -1, &st, NULL);
                 if (rc != SQLITE_OK)
                         goto fail;
@@ -368,6 +413,10 @@ static int save_result(rsd_store *s, int64_t id, const scene_meta *m, const rsd_
                 sqlite3_bind_text(st, 10, params_text, -1, SQLITE_STATIC);
                 sqlite3_bind_text(st, 11, summary_text, -1, SQLITE_STATIC);
                 sqlite3_bind_text(st, 12, now, -1, SQLITE_STATIC);
+                if (ir_png)
+                        sqlite3_bind_blob64(st, 13, ir_png, ir_len, SQLITE_STATIC);
+                else
+                        sqlite3_bind_null(st, 13);
         } else {
                 rc = sqlite3_prepare_v2(db, "DELETE FROM scene_gt WHERE scene_id = ?1", -1, &st, NULL);
                 if (rc != SQLITE_OK)
@@ -402,6 +451,7 @@ fail:
         r = rsd_store_fail(s, rc);
 out:
         free(color_png);
+        free(ir_png);
         free(params_text);
         free(summary_text);
         free(processing_text);
@@ -468,7 +518,8 @@ static int process_scene(rsd_job_ctx *c, int64_t id, double base, double span, c
         if (n < 1)
                 return rsd_job_fail(c, -EINVAL, "scene %lld has no frames", (long long)id);
 
-        uint64_t need = (uint64_t)n * (uint64_t)m.width * (uint64_t)m.height * 5, budget = rsd_memory_budget();
+        /* decoded bytes per pixel: depth 2, colour 3, IR 1 */
+        uint64_t need = (uint64_t)n * (uint64_t)m.width * (uint64_t)m.height * (m.n_ir > 0 ? 6 : 5), budget = rsd_memory_budget();
         if (need > budget)
                 return rsd_job_fail(c, -EFBIG, "scene %lld: %d frames need %.1f GiB decoded, more than the %.1f GiB "
                                     "budget; process fewer with max_frames", (long long)id, n, need / 1073741824.0,
@@ -484,10 +535,12 @@ static int process_scene(rsd_job_ctx *c, int64_t id, double base, double span, c
 
         uint16_t **depth = calloc((size_t)n, sizeof(*depth));
         uint8_t **color = calloc((size_t)n, sizeof(*color));
+        uint8_t **ir = calloc((size_t)n, sizeof(*ir));
+        uint8_t *ir_median = NULL;
         rsd_consolidate_result res = {0};
         int r = 0;
-        bool have_color = true;
-        if (!depth || !color) {
+        bool have_color = true, have_ir = true;
+        if (!depth || !color || !ir) {
                 r = rsd_job_fail(c, -ENOMEM, "out of memory");
                 goto out;
         }
@@ -495,7 +548,7 @@ static int process_scene(rsd_job_ctx *c, int64_t id, double base, double span, c
         snprintf(stage, sizeof(stage), "scene %lld: decoding", (long long)id);
         for (int i = 0; i < n; i += DECODE_BATCH) {
                 int bad = i, cnt = RSD_MIN(DECODE_BATCH, n - i);
-                k = decode_frames(s, id, i, cnt, m.width, m.height, depth, color, &bad);
+                k = decode_frames(s, id, i, cnt, m.width, m.height, depth, color, ir, &bad);
                 scene_meta now;
                 if (k == -ENOENT && load_meta(s, id, &now) == -ENOENT) {
                         r = rsd_job_fail(c, -ESTALE, "scene %lld was deleted while it was processed", (long long)id);
@@ -506,8 +559,10 @@ static int process_scene(rsd_job_ctx *c, int64_t id, double base, double span, c
                                          k == -ENOENT ? "missing" : strerror(-k));
                         goto out;
                 }
-                for (int j = i; j < i + cnt; j++)
+                for (int j = i; j < i + cnt; j++) {
                         have_color &= color[j] != NULL;
+                        have_ir &= ir[j] != NULL;
+                }
                 rsd_job_progress(c, base + span * 0.3 * (i + cnt) / n, stage, id);
                 if (rsd_job_cancelled(c)) {
                         r = rsd_job_fail(c, -ECANCELED, "cancelled");
@@ -534,13 +589,34 @@ static int process_scene(rsd_job_ctx *c, int64_t id, double base, double span, c
                 r = rsd_job_fail(c, -ECANCELED, "cancelled");
                 goto out;
         }
+        /* the IR median over the kept frames, as the colour median: the scene's IR for the
+         * features (daemon/noise), only when every frame has one */
+        if (have_ir && res.complete && res.n_kept > 0) {
+                const uint8_t **kept = calloc((size_t)res.n_kept, sizeof(*kept));
+                int nk = 0;
+                ir_median = malloc((size_t)m.width * m.height);
+                if (!kept || !ir_median) {
+                        free(kept);
+                        r = rsd_job_fail(c, -ENOMEM, "out of memory");
+                        goto out;
+                }
+                for (int i = 0; i < res.n_frames && nk < res.n_kept; i++)
+                        if (res.frames[i].verdict == RSD_FRAME_KEPT)
+                                kept[nk++] = ir[i];
+                k = rsd_gray_median(kept, nk, m.width, m.height, p.threads, ir_median);
+                free(kept);
+                if (k < 0) {
+                        r = rsd_job_fail(c, k, "scene %lld: IR median failed: %s", (long long)id, strerror(-k));
+                        goto out;
+                }
+        }
         const char *state = res.scene == RSD_SCENE_OK ? "complete" : "rejected";
         char reason[160] = "";
         if (res.scene != RSD_SCENE_OK)
                 snprintf(reason, sizeof(reason), "too few frames kept: %d of %d (motion or lighting changes)",
                          res.n_kept, n);
         cJSON *summary = summary_json(&res, in.depth, n, (size_t)m.width * m.height);
-        k = save_result(s, id, &m, &res, &p, max_frames, state, reason[0] ? reason : NULL, summary);
+        k = save_result(s, id, &m, &res, &p, max_frames, state, reason[0] ? reason : NULL, summary, ir_median);
         if (k == -ESTALE) {
                 cJSON_Delete(summary);
                 r = rsd_job_fail(c, k, "scene %lld was deleted or changed while it was processed", (long long)id);
@@ -566,8 +642,12 @@ out:
                 free(depth[i]);
         for (int i = 0; color && i < n; i++)
                 free(color[i]);
+        for (int i = 0; ir && i < n; i++)
+                free(ir[i]);
         free(depth);
         free(color);
+        free(ir);
+        free(ir_median);
         rsd_consolidate_result_free(&res);
         return r;
 }

@@ -16,6 +16,8 @@ typedef struct rsd_scene_gt {
         uint8_t *closed_mask;
         void *color_median_png;
         size_t color_median_len;
+        void *ir_median_png;    /* Y8 PNG, NULL when the frames had no IR */
+        size_t ir_median_len;
         cJSON *summary, *params;
 } rsd_scene_gt;
 
@@ -29,3 +31,7 @@ int rsd_scene_truth_save(rsd_store *s, int64_t scene_id, int w, int h, const flo
 /* Decodes a stored frame: depth (Z16) and colour (RGB8, NULL when absent). */
 int rsd_scene_frame_decode(rsd_store *s, int64_t scene_id, int index, int width, int height,
                            uint16_t **ret_depth, uint8_t **ret_color);
+/* Decodes a stored frame's left IR (Y8, width·height, malloc'd): -ENODATA when the frame has
+ * none, -ENOENT when there is no such frame, -EBADMSG when it is not a width×height Y8 PNG. */
+int rsd_scene_frame_decode_ir(rsd_store *s, int64_t scene_id, int index, int width, int height,
+                              uint8_t **ret_ir);

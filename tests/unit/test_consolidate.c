@@ -162,6 +162,38 @@ static void test_color_median(void) {
         }
 }
 
+/* The IR median: the same numpy median on single-channel frames, odd sizes included. */
+static void test_gray_median(void) {
+        const int w = 37, h = 5, ne = w * h;
+        const int ns[] = {1, 2, 7, 30};
+        rsd_rng g;
+
+        rsd_rng_seed(&g, 11);
+        for (size_t t = 0; t < RSD_ARRAY_SIZE(ns); t++) {
+                int n = ns[t];
+                uint8_t *stack = xmalloc((size_t)n * ne), *m = xmalloc(ne);
+                const uint8_t **frames = xmalloc(n * sizeof(*frames));
+                uint16_t *v = xmalloc(n * sizeof(*v));
+
+                for (int f = 0; f < n; f++)
+                        frames[f] = stack + (size_t)f * ne;
+                for (size_t i = 0; i < (size_t)n * ne; i++)
+                        stack[i] = (uint8_t)(rsd_rng_next(&g) % 256);
+                CHECK(rsd_gray_median(frames, n, w, h, 2, m) == 0, "n=%d", n);
+                for (int i = 0; i < ne; i++) {
+                        for (int f = 0; f < n; f++)
+                                v[f] = stack[(size_t)f * ne + i];
+                        double want = oracle_median(v, n);
+                        CHECK_BREAK(m[i] == (uint8_t)floor(want + 0.5), "n=%d el=%d median %d want %.1f", n, i, m[i], want);
+                }
+                free(stack);
+                free(m);
+                free(frames);
+                free(v);
+        }
+        CHECK(rsd_gray_median(NULL, 1, w, h, 1, (uint8_t[1]){0}) == -EINVAL, "NULL frames");
+}
+
 /* ---- Step 2: motion ---------------------------------------------------------------------- */
 
 static void test_motion(void) {
@@ -681,6 +713,7 @@ static void test_pipeline(void) {
 int main(void) {
         test_depth_median();
         test_color_median();
+        test_gray_median();
         test_motion();
         test_scene();
         test_speckle();
