@@ -533,6 +533,12 @@ static size_t export_gt_files(rsd_reply *r, const rsd_scene_gt *g, double scale)
                                 memcpy(copy, g->color_median_png, g->color_median_len);
                         attach_file(r, "color_median.png", copy ? 0 : -ENOMEM, copy, g->color_median_len);
                 }
+                if (g->ir_median_png) {
+                        uint8_t *copy = malloc(g->ir_median_len);
+                        if (copy)
+                                memcpy(copy, g->ir_median_png, g->ir_median_len);
+                        attach_file(r, "ir_median.png", copy ? 0 : -ENOMEM, copy, g->ir_median_len);
+                }
         }
         free(u16);
         free(m8);
@@ -652,13 +658,22 @@ static int m_scene_export(rsd_daemon *d, rsd_client *c, const cJSON *params, rsd
                 snprintf(name, sizeof(name), "depth/%06d.png", b.index);
                 int64_t shape = (int64_t)b.depth_len;
                 size_t depth_att = r->n_atts;
-                bytes += b.depth_len + b.color_len;
-                if (rsd_reply_attach(r, name, "|u1", "png", 1, &shape, b.depth_png, b.depth_len) < 0)
+                bytes += b.depth_len + b.color_len + b.ir_len;
+                if (rsd_reply_attach(r, name, "|u1", "png", 1, &shape, b.depth_png, b.depth_len) < 0) {
                         b.color_png = (free(b.color_png), NULL);
-                else if (b.color_png) {
-                        snprintf(name, sizeof(name), "color/%06d.png", b.index);
-                        shape = (int64_t)b.color_len;
-                        rsd_reply_attach(r, name, "|u1", "png", 1, &shape, b.color_png, b.color_len);
+                        b.ir_png = (free(b.ir_png), NULL);
+                } else {
+                        /* the reply takes each blob, attached or not */
+                        if (b.color_png) {
+                                snprintf(name, sizeof(name), "color/%06d.png", b.index);
+                                shape = (int64_t)b.color_len;
+                                rsd_reply_attach(r, name, "|u1", "png", 1, &shape, b.color_png, b.color_len);
+                        }
+                        if (b.ir_png) {
+                                snprintf(name, sizeof(name), "ir/%06d.png", b.index);
+                                shape = (int64_t)b.ir_len;
+                                rsd_reply_attach(r, name, "|u1", "png", 1, &shape, b.ir_png, b.ir_len);
+                        }
                 }
                 /* depth_png now belongs to the reply, which lives until the reply is sent */
                 if (processed && want_noise && r->n_atts > depth_att)
@@ -704,6 +719,18 @@ static int m_scene_frame(rsd_daemon *d, rsd_client *c, const cJSON *params, rsd_
                 int64_t shape[3] = {h, w, ch};
                 size_t n = (size_t)w * h * ch * (bits / 8);
                 rsd_reply_attach(r, parts[i].name, bits == 16 ? "<u2" : "|u1", NULL, ch == 1 ? 2 : 3, shape, px, n);
+        }
+        if (b.ir_png && !r->error_code) {
+                /* Y8: the generic decode above would widen it to 16 bits */
+                int w, h;
+                uint8_t *px;
+                if (rsd_png_decode_gray8(b.ir_png, b.ir_len, &w, &h, &px) < 0)
+                        rsd_reply_error(r, RSD_RPC_INTERNAL_ERROR, "stored ir image of frame %lld is not a "
+                                        "readable 8-bit PNG", (long long)index);
+                else {
+                        int64_t shape[2] = {h, w};
+                        rsd_reply_attach(r, "ir", "|u1", NULL, 2, shape, px, (size_t)w * h);
+                }
         }
         rsd_frame_blobs_free(&b);
         return r->error_code;
@@ -922,6 +949,12 @@ static int m_scene_gt(rsd_daemon *d, rsd_client *c, const cJSON *params, rsd_rep
                 rsd_reply_attach(r, "color_median", "|u1", NULL, 3, s3, px, n * 3);
         else
                 free(px);
+        uint8_t *ir = NULL;
+        if (g.ir_median_png && rsd_png_decode_gray8(g.ir_median_png, g.ir_median_len, &w, &h, &ir) == 0 &&
+            w == g.width && h == g.height)
+                rsd_reply_attach(r, "ir_median", "|u1", NULL, 2, s2, ir, n);
+        else
+                free(ir);
         float *truth;
         if (rsd_scene_truth_load(d->store, id, &w, &h, &truth) == 0) {
                 if (w == g.width && h == g.height)
