@@ -15,6 +15,7 @@ integration_tests = [
   ['test_storage_full', 120],
   ['test_watchdog', 120],
   ['test_consolidation', 240],
+  ['test_ir', 180],
   ['test_noise_model', 400],
   ['test_model_improve', 180],
   ['test_vae_train', 400],
