@@ -6,6 +6,7 @@ scene.get, the SQLite file, scene.frame, scene.export and `rsdctl scene export`.
 import sys
 
 sys.dont_write_bytecode = True
+import io
 import json
 import math
 import os
@@ -101,8 +102,9 @@ class RecordedScene(RsdTestCase):
         ctl = s["controls"]
         for k in ("emitter_on", "laser_power_mw", "exposure_us", "gain"):
             self.assertIn(k, ctl)
-        # bytes = the stored PNG bytes
-        row = db_query(self.daemon.db, "SELECT sum(length(depth_png)) + sum(length(color_png)) AS b "
+        # bytes = the stored PNG bytes (depth, colour and the simulator's IR)
+        row = db_query(self.daemon.db, "SELECT sum(length(depth_png)) + sum(length(color_png)) + "
+                       "sum(length(ir_png)) AS b "
                        "FROM frames WHERE scene_id = ?", (self.sid,))[0]
         self.assertEqual(s["bytes"], row["b"])
 
@@ -157,8 +159,14 @@ class RecordedScene(RsdTestCase):
             res, atts = self.c.call_with_attachments("scene.frame", {"id": self.sid, "index": idx})
             self.assertEqual(res["scene_id"], self.sid)
             self.assertEqual(res["index"], idx)
-            self.assertEqual(len(atts), 2, res)
-            (dm, dbytes), (cm, cbytes) = atts
+            self.assertEqual(len(atts), 3, res)
+            (dm, dbytes), (cm, cbytes), (im, ibytes) = atts
+            self.assertEqual((im["name"], im["dtype"], im["shape"]), ("ir", "|u1", [H, W]))
+            ipng = db_query(self.daemon.db, "SELECT ir_png FROM frames WHERE scene_id = ? AND idx = ?",
+                            (self.sid, idx))[0]["ir_png"]
+            ir = rsdtest.np.asarray(rsdtest.Image.open(io.BytesIO(bytes(ipng))))
+            self.assertTrue((attachment_array(im, ibytes) == ir).all(),
+                            "scene.frame IR of frame %d differs from the stored PNG" % idx)
             self.assertEqual(dm["name"], "depth")
             self.assertEqual(dm["dtype"], "<u2")
             self.assertEqual(dm["shape"], [H, W])
@@ -198,7 +206,7 @@ class RecordedScene(RsdTestCase):
             self.assertEqual(res["start"], start)
             n = len(res["frames"])
             self.assertEqual(n, min(64, FRAMES - start), res["frames"][:3])
-            self.assertEqual(len(atts), 2 * n)
+            self.assertEqual(len(atts), 3 * n)   # depth, colour, IR
             if camera_json is None:
                 camera_json = res["camera_json"]
             else:
@@ -206,10 +214,11 @@ class RecordedScene(RsdTestCase):
             for k, fr in enumerate(res["frames"]):
                 idx = start + k
                 self.assertEqual(fr["index"], idx)
-                (dm, db), (cm, cb) = atts[2 * k], atts[2 * k + 1]
+                (dm, db), (cm, cb), (im, ib) = atts[3 * k], atts[3 * k + 1], atts[3 * k + 2]
                 self.assertEqual(dm["name"], "depth/%06d.png" % idx)
                 self.assertEqual(cm["name"], "color/%06d.png" % idx)
-                for m, b in ((dm, db), (cm, cb)):
+                self.assertEqual(im["name"], "ir/%06d.png" % idx)
+                for m, b in ((dm, db), (cm, cb), (im, ib)):
                     self.assertEqual(m["dtype"], "|u1")
                     self.assertEqual(m["encoding"], "png")
                     self.assertEqual(m["shape"], [m["nbytes"]])
@@ -233,7 +242,7 @@ class RecordedScene(RsdTestCase):
         res, atts = self.c.call_with_attachments("scene.export", {"id": self.sid})
         self.assertEqual(res["start"], 0)
         self.assertEqual(len(res["frames"]), 16)
-        self.assertEqual(len(atts), 32)
+        self.assertEqual(len(atts), 48)
         res, atts = self.c.call_with_attachments("scene.export", {"id": self.sid, "start": FRAMES - 1,
                                                                   "count": 64})
         self.assertEqual(len(res["frames"]), 1)
@@ -263,7 +272,7 @@ class RecordedScene(RsdTestCase):
         self.assertAlmostEqual(cj["depth_scale"], 0.001, places=9)
         self.assertAlmostEqual(cj["baseline_m"], s["camera"]["baseline_m"], places=6)
         names = ["%06d.png" % i for i in range(FRAMES)]
-        for sub in ("color", "depth"):
+        for sub in ("color", "depth", "ir"):
             self.assertEqual(sorted(os.listdir(os.path.join(out, sub))), names,
                              "%s/ does not hold exactly %s..%s" % (sub, names[0], names[-1]))
         blobs = {r["idx"]: r for r in db_query(self.daemon.db, "SELECT idx, depth_png, color_png "
