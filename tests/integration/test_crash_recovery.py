@@ -57,7 +57,7 @@ class CrashRecovery(RsdTestCase):
         # the stored frames can still be read
         if rows:
             res, atts = c.call_with_attachments("scene.frame", {"id": sid, "index": len(rows) - 1})
-            self.assertEqual(len(atts), 2)
+            self.assertEqual(len(atts), 3)   # depth, colour, IR
 
         # a new recording works, and the failed scene is untouched by it
         sid2, final, _, _ = self.record(d, frames=20, label="after-crash")

@@ -250,7 +250,7 @@ class BoundedQueues(RsdTestCase):
             for i in range(n):
                 r = hog.read_message()
                 self.assertEqual(r.get("id"), 10 + i)
-                self.assertEqual(len(r["_attachments"]), 2)
+                self.assertEqual(len(r["_attachments"]), 3)   # depth, colour, IR
         except rsdtest.ConnectionClosed:
             pass   # disconnected instead: fine
         self.assertEqual(other.call("daemon.status")["pid"], d.pid)

@@ -41,7 +41,7 @@ class StorageFull(RsdTestCase):
         self.assertEqual(db_scene(d.db, sid)["state"], "failed")
         res, atts = c.call_with_attachments("scene.frame", {"id": sid, "index": len(rows) - 1})
         self.assertEqual(res["index"], len(rows) - 1)
-        self.assertEqual(len(atts), 2)
+        self.assertEqual(len(atts), 3)   # depth, colour, IR
         self.assertEqual(len(atts[0][1]), rsdtest.H * rsdtest.W * 2)
 
         # freeing space makes recording possible again
