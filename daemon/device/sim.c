@@ -461,23 +461,29 @@ static bool sim_render_ready(const rsd_sim_camera *s, uint32_t idx, const rsd_ca
 }
 
 /* The features the library effects read, from the clean render: the same code and
- * conversion the fitter applies to a proxy GT, so truth and model see the same inputs. No IR
- * plane: recorded scenes now carry an IR median, but the fitter's scene features
- * (daemon/model/dataset.c) do not read it yet, so low_albedo_dropout reads luma there; the
- * truth must too. When the fitter sets .ir, set it here as well (from the clean render). */
+ * conversion the fitter applies to a proxy GT (and its colour and IR medians), so truth and
+ * model see the same inputs. The IR plane is the noise-free IR at the scene's exposure. */
 static int sim_noise_features(sim_job *j) {
         const rsd_sim_render *r = j->render;
         size_t n = (size_t) r->view.width * (size_t) r->view.height;
         rsd_features feat;
         int k;
 
+        uint8_t *ir = malloc(n);
+        if (!ir)
+                return -ENOMEM;
+        for (size_t i = 0; i < n; i++) {
+                double dn = rsd_sim_ir_clean_dn(&j->effects.ir, r->ir[i], r->cos_inc[i], r->z[i], r->gloss[i], 1.0);
+                ir[i] = (uint8_t) lrint(RSD_CLAMP(dn, 0.0, 255.0));
+        }
         rsd_features_input in = {
                 .width = r->view.width, .height = r->view.height,
-                .depth_m = r->z, .color = r->color,
+                .depth_m = r->z, .color = r->color, .ir = ir,
                 .fx = r->view.fx, .fy = r->view.fy, .cx = r->view.cx, .cy = r->view.cy,
                 .baseline_m = r->view.baseline_m,
         };
         k = rsd_features_compute(&in, NULL, &feat);
+        free(ir);
         if (k < 0)
                 return k;
         rsd_pixel_features *pf = malloc(n * sizeof(*pf));
@@ -521,6 +527,8 @@ static void sim_job_work(uv_work_t *req) {
         /* the scene is static: ray cast it once, frames only add noise */
         rsd_sim_render_scene(j->render, scene, NULL);
         rsd_sim_render_effects(j->render, &j->effects);
+        j->effects.ir.exposure = 1;
+        j->effects.ir.exposure = rsd_sim_ir_auto_exposure(j->render, &j->effects.ir);
         if (j->noise)
                 j->r = sim_noise_features(j);
         else if (j->alt)
@@ -574,6 +582,7 @@ static int sim_job_install(rsd_sim_camera *s, sim_job *j) {
         rsd_sim_render_free(s->render);
         s->render = j->render;
         j->render = NULL;
+        s->opt.effects.ir.exposure = j->effects.ir.exposure;     /* the scene's, set by the job */
         rsd_noise_plan_free(s->noise_plan);
         s->noise_plan = j->noise_plan;
         j->noise_plan = NULL;

@@ -727,7 +727,32 @@ void rsd_sim_ir_params_init(rsd_sim_ir_params *p) {
                 .specular_n = 20,
                 .read_dn = 1.5,
                 .shot = 0.1,
+                .exposure = 1,
         };
+}
+
+double rsd_sim_ir_auto_exposure(const rsd_sim_render *r, const rsd_sim_ir_params *p) {
+        enum { NB = 4096, TARGET = 230 };
+        static _Thread_local uint32_t hist[NB];
+        size_t n = 0;
+
+        memset(hist, 0, sizeof(hist));
+        for (size_t i = 0; i < r->n; i++) {
+                double z = r->z[i];
+                if (!(z > 0))
+                        continue;
+                double dn = r->ir[i] * (p->ambient_dn + p->projector_dn * RSD_CLAMP(r->cos_inc[i], 0.0f, 1.0f) /
+                                                                RSD_MAX(z * z, 1e-6));
+                hist[dn >= NB - 1 ? NB - 1 : (int) dn]++;
+                n++;
+        }
+        if (!n)
+                return 1;
+        size_t above = 0, lim = n / 200;
+        int b = NB - 1;
+        while (b > 0 && above + hist[b] <= lim)
+                above += hist[b--];
+        return b + 1 > TARGET ? (double) TARGET / (b + 1) : 1.0;
 }
 
 double rsd_sim_ir_clean_dn(const rsd_sim_ir_params *p, double ir_albedo, double cos_inc, double z,
@@ -742,7 +767,7 @@ double rsd_sim_ir_clean_dn(const rsd_sim_ir_params *p, double ir_albedo, double 
          * mirror direction points back into the imager where the surface faces the camera */
         if (gloss > 0 && p->specular_dn > 0)
                 v += gloss * p->specular_dn * pow(c, p->specular_n);
-        return v;
+        return v * p->exposure;
 }
 
 void rsd_sim_effects_init_minimal(rsd_sim_effects *e) {
@@ -1476,7 +1501,7 @@ void rsd_sim_synthesize_ir(const rsd_sim_render *r, const rsd_sim_ir_params *p, 
         const rsd_sim_view *v = &r->view;
         /* the diffuse part per pixel without pow() (the lobe only on glossy pixels), the
          * noise from the q8 Gaussian table as for colour: ~2 ms at 848x480 */
-        double amb = p->ambient_dn * gain, proj = p->projector_dn;
+        double amb = p->ambient_dn * gain * p->exposure, proj = p->projector_dn * p->exposure;
         int32_t sig[256];
         rsd_rng rng;
 

@@ -134,6 +134,8 @@ typedef struct rsd_sim_ir_params {
         double specular_n;         /* 20: lobe width, the same as the specular dropout's k */
         double read_dn;            /* 1.5: read noise of the global-shutter imager, DN */
         double shot;               /* 0.1 DN per DN: shot noise variance at ~10 e⁻ per DN */
+        double exposure;           /* 1: scales the signal (not the noise model's DN); set per
+                                    * scene by rsd_sim_ir_auto_exposure */
 } rsd_sim_ir_params;
 
 void rsd_sim_ir_params_init(rsd_sim_ir_params *p);      /* the defaults above */
@@ -255,6 +257,11 @@ void rsd_sim_sphere_rect(const rsd_sim_view *v, const rsd_sim_sphere *sp, rsd_si
 void rsd_sim_synthesize(const rsd_sim_render *r, const rsd_sim_effects *e, uint64_t frame_seed,
                         double color_gain, uint16_t *depth, uint8_t *color);
 
+/* Auto-exposure for a static scene: the exposure that keeps the brightest 0.5% of the
+ * diffuse returns (room light and projector pattern, no specular lobe) at 230 DN, capped at
+ * 1. A D4xx adjusts its exposure so near bright matte surfaces do not clip; the projector's
+ * mirror return is ~10× full scale and still does (which is what specular dropout is). */
+double rsd_sim_ir_auto_exposure(const rsd_sim_render *r, const rsd_sim_ir_params *p);
 /* Per-frame pass of the left IR: Y8 into the full-view buffer ir (width·height), writing
  * only r->rect (geometry pass done; the effects pass is not needed). gain as color_gain.
  * Byte-identical for the same render, parameters and frame_seed; its stream is independent

@@ -90,6 +90,15 @@ int rsd_noise_scene_load(rsd_store *s, int64_t scene_id, rsd_noise_gt gt, rsd_no
                 else
                         free(rgb);      /* a scene without usable colour: photometric features are NaN */
         }
+        if (g.ir_median_png) {
+                int w, h;
+                uint8_t *ir = NULL;
+                if (rsd_png_decode_gray8(g.ir_median_png, g.ir_median_len, &w, &h, &ir) == 0 && w == sc->width &&
+                    h == sc->height)
+                        sc->ir = ir;
+                else
+                        free(ir);       /* unusable IR: the IR features are NaN, luma stands in */
+        }
         rsd_scene_gt_free(&g);
         if (gt == RSD_NOISE_GT_TRUTH) {
                 int tw, th;
@@ -113,7 +122,7 @@ int rsd_noise_scene_load(rsd_store *s, int64_t scene_id, rsd_noise_gt gt, rsd_no
 
         rsd_features_input in = {
                 .width = sc->width, .height = sc->height,
-                .depth_m = sc->gt_m, .pixel_class = sc->pixel_class, .color = sc->color,
+                .depth_m = sc->gt_m, .pixel_class = sc->pixel_class, .color = sc->color, .ir = sc->ir,
                 .fx = sc->cam.fx, .fy = sc->cam.fy, .cx = sc->cam.cx, .cy = sc->cam.cy,
                 .baseline_m = sc->cam.baseline_m,
         };
@@ -162,6 +171,7 @@ void rsd_noise_scene_free(rsd_noise_scene *sc) {
         free(sc->gt_m);
         free(sc->pixel_class);
         free(sc->color);
+        free(sc->ir);
         rsd_features_free(&sc->feat);
         memset(sc, 0, sizeof(*sc));
 }

@@ -20,6 +20,7 @@ typedef struct rsd_noise_scene {
         float *gt_m;                    /* proxy GT, metres, 0 = hole */
         uint8_t *pixel_class;           /* rsd_pixel_class */
         uint8_t *color;                 /* colour median RGB8, or NULL */
+        uint8_t *ir;                    /* left-IR median Y8, or NULL (recorded without IR) */
         rsd_features feat;
         int n_kept;                     /* frames the consolidation kept */
         size_t gt_pixels;               /* pixels with a GT depth */

@@ -79,7 +79,8 @@ typedef struct rsd_pixel_features {
         double ir;                /* left-IR intensity 0..1, NAN when not recorded */
         double texture;           /* local texture energy (std of intensity over the matching
                                    * window, intensity units 0..1), > 0 */
-        double highlight;         /* saturated/highlight fraction of the window, 0..1 */
+        double highlight;         /* saturated fraction of the window, 0..1: of the IR when
+                                   * recorded, else of the colour channels */
         int u, v;                 /* column, row */
         double border_dist;       /* distance to the nearest image border, px */
         bool gt_measured;         /* the ground-truth pixel was measured, not filled */

@@ -140,11 +140,13 @@ void rsd_fit_features_from_planes(const rsd_features *feat, size_t i, rsd_pixel_
                 out->texture = tex;
         else if (isfinite(irtex))
                 out->texture = irtex;
+        /* the imager that saturates is the IR one (effects.md specular_dropout): its
+         * saturation when recorded; colour highlights stand in for it otherwise */
         float hl = PL(RSD_FEAT_HIGHLIGHT), irsat = PL(RSD_FEAT_IR_SATURATION);
-        if (isfinite(hl))
-                out->highlight = hl;
-        else if (isfinite(irsat))
+        if (isfinite(irsat))
                 out->highlight = irsat;
+        else if (isfinite(hl))
+                out->highlight = hl;
         float bd = PL(RSD_FEAT_BORDER_DIST);
         if (isfinite(bd))
                 out->border_dist = bd;

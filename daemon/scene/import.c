@@ -25,6 +25,8 @@
 typedef struct import_frame {
         uint16_t *depth;
         uint8_t *color;       /* may be NULL */
+        void *ir_png;         /* the left IR as stored (Y8 PNG, checked), or NULL */
+        size_t ir_len;
         double timestamp_ms;
 } import_frame;
 
@@ -48,6 +50,7 @@ static void import_scene_free(import_scene *s) {
         for (int i = 0; i < s->n; i++) {
                 free(s->frames[i].depth);
                 free(s->frames[i].color);
+                free(s->frames[i].ir_png);
         }
         free(s->frames);
         s->frames = NULL;
@@ -167,6 +170,27 @@ static int load_color(rsd_job_ctx *c, const char *path, int width, int height, u
         return 0;
 }
 
+/* An IR frame of rsd's export: kept as the PNG it is, once it decodes as Y8 of the depth's size. */
+static int load_ir(rsd_job_ctx *c, const char *path, int width, int height, void **ret, size_t *ret_len) {
+        void *buf;
+        size_t len;
+        int k = read_file(c, path, &buf, &len);
+        if (k < 0)
+                return k;
+        int w, h;
+        uint8_t *px = NULL;
+        k = rsd_png_decode_gray8(buf, len, &w, &h, &px);
+        free(px);
+        if (k < 0 || w != width || h != height) {
+                free(buf);
+                return k < 0 ? rsd_job_fail(c, k, "%s: cannot decode it as an 8-bit greyscale PNG", path)
+                             : rsd_job_fail(c, -EBADMSG, "%s: %dx%d, but the depth is %dx%d", path, w, h, width, height);
+        }
+        *ret = buf;
+        *ret_len = len;
+        return 0;
+}
+
 static int cmp_str(const void *a, const void *b) {
         return strcmp(*(char *const *)a, *(char *const *)b);
 }
@@ -271,11 +295,12 @@ static int import_export_layout(rsd_job_ctx *c, const char *dir, import_scene *s
         s->intr = (rsd_intrinsics){(int)w, (int)h, fx, fy, cx, cy};
         s->fps = (int)fps;
 
-        char ddir[4096], cdir[4096];
+        char ddir[4096], cdir[4096], idir[4096];
         if (!join(ddir, sizeof(ddir), dir, "depth")) return rsd_job_fail(c, -ENAMETOOLONG, "%s: path too long", dir);
         if (!join(cdir, sizeof(cdir), dir, "color")) return rsd_job_fail(c, -ENAMETOOLONG, "%s: path too long", dir);
-        char **dn = NULL, **cn = NULL;
-        int nd = 0, nc = 0;
+        if (!join(idir, sizeof(idir), dir, "ir")) return rsd_job_fail(c, -ENAMETOOLONG, "%s: path too long", dir);
+        char **dn = NULL, **cn = NULL, **in = NULL;
+        int nd = 0, nc = 0, ni = 0;
         k = list_numbered(c, ddir, "", ".png", &dn, &nd);
         if (k < 0)
                 return rsd_job_fail(c, k, "%s: cannot list it: %s", ddir, strerror(-k));
@@ -290,14 +315,30 @@ static int import_export_layout(rsd_job_ctx *c, const char *dir, import_scene *s
                 free_names(dn, nd);
                 return rsd_job_fail(c, k, "%s: cannot list it: %s", cdir, strerror(-k));
         }
+        k = list_numbered(c, idir, "", ".png", &in, &ni);
+        if (k == -ENOENT)
+                ni = 0;   /* IR is optional (older exports, other cameras) */
+        else if (k < 0) {
+                free_names(dn, nd);
+                free_names(cn, nc);
+                return rsd_job_fail(c, k, "%s: cannot list it: %s", idir, strerror(-k));
+        }
         int r = 0;
         if (nc && nc != nd) {
                 r = rsd_job_fail(c, -EBADMSG, "%s has %d frames but %s has %d", ddir, nd, cdir, nc);
                 goto out;
         }
+        if (ni && ni != nd) {
+                r = rsd_job_fail(c, -EBADMSG, "%s has %d frames but %s has %d", ddir, nd, idir, ni);
+                goto out;
+        }
         for (int i = 0; i < nd && r == 0; i++) {
                 if (nc && strcmp(dn[i], cn[i]) != 0) {
                         r = rsd_job_fail(c, -EBADMSG, "%s/%s has no colour frame of the same name", ddir, dn[i]);
+                        break;
+                }
+                if (ni && strcmp(dn[i], in[i]) != 0) {
+                        r = rsd_job_fail(c, -EBADMSG, "%s/%s has no IR frame of the same name", ddir, dn[i]);
                         break;
                 }
                 if ((r = add_frame(s, c, ddir)) < 0)
@@ -311,6 +352,10 @@ static int import_export_layout(rsd_job_ctx *c, const char *dir, import_scene *s
                         if (!join(path, sizeof(path), cdir, cn[i])) { r = rsd_job_fail(c, -ENAMETOOLONG, "%s: path too long", cdir); break; }
                         r = load_color(c, path, s->intr.width, s->intr.height, &f->color);
                 }
+                if (r == 0 && ni) {
+                        if (!join(path, sizeof(path), idir, in[i])) { r = rsd_job_fail(c, -ENAMETOOLONG, "%s: path too long", idir); break; }
+                        r = load_ir(c, path, s->intr.width, s->intr.height, &f->ir_png, &f->ir_len);
+                }
                 rsd_job_progress(c, 0.8 * (i + 1) / nd, "reading", 0);
                 if (r == 0 && rsd_job_cancelled(c))
                         r = rsd_job_fail(c, -ECANCELED, "cancelled");
@@ -318,6 +363,7 @@ static int import_export_layout(rsd_job_ctx *c, const char *dir, import_scene *s
 out:
         free_names(dn, nd);
         free_names(cn, nc);
+        free_names(in, ni);
         return r;
 }
 
@@ -554,7 +600,7 @@ static int store_import(rsd_job_ctx *c, import_scene *is, const char *label, con
                 goto fail;
         int64_t bytes = 0;
         for (int i = 0; i < n; i++)
-                bytes += (int64_t)(dlen[i] + clen[i]);
+                bytes += (int64_t)(dlen[i] + clen[i] + is->frames[i].ir_len);
         char source[32];
         snprintf(source, sizeof(source), "import:%s", is->format);
         sqlite3_bind_text(st, 1, label, -1, SQLITE_TRANSIENT);
@@ -580,7 +626,7 @@ static int store_import(rsd_job_ctx *c, import_scene *is, const char *label, con
                 goto fail;
         id = sqlite3_last_insert_rowid(db);
         rc = sqlite3_prepare_v2(db, "INSERT INTO frames (scene_id, idx, sequence, timestamp_ms, depth_png, "
-                                "color_png, flags) VALUES (?1, ?2, ?2, ?3, ?4, ?5, 0)", -1, &st, NULL);
+                                "color_png, ir_png, flags) VALUES (?1, ?2, ?2, ?3, ?4, ?5, ?6, 0)", -1, &st, NULL);
         if (rc != SQLITE_OK)
                 goto fail;
         for (int i = 0; i < n; i++) {
@@ -603,6 +649,10 @@ static int store_import(rsd_job_ctx *c, import_scene *is, const char *label, con
                         sqlite3_bind_blob64(st, 5, cpng[i], clen[i], SQLITE_STATIC);
                 else
                         sqlite3_bind_null(st, 5);
+                if (is->frames[i].ir_png)
+                        sqlite3_bind_blob64(st, 6, is->frames[i].ir_png, is->frames[i].ir_len, SQLITE_STATIC);
+                else
+                        sqlite3_bind_null(st, 6);
                 rc = sqlite3_step(st);
                 if (rc != SQLITE_DONE)
                         goto fail;

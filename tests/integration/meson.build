@@ -56,15 +56,14 @@ test('test_report_render', python,
 # HIDDEN) plus the control "none", with the library's own truth (hidden_*); and the same loop on
 # misspecified truth (alt_hidden_*): the simulator's independent implementations of the hidden
 # effects (rsdd --sim-truth alt, daemon/device/sim_truth_alt.h), whose functional forms are not
-# the library's. Not in the alt list: specular_dropout, whose alt form (glossy surfaces facing
-# the projector) leaves no trace in the colour-only features the library's specular effect
-# reads; the loop finds nothing there (README, "Not yet"). They may run side by side: each has
-# its own daemon.
+# the library's. The alt specular dropout (glossy surfaces facing the projector) shows only in
+# the IR the simulator records with every frame (its saturation), not in colour. They may run
+# side by side: each has its own daemon.
 hidden_sweeps = [
   ['library', 'hidden_', ['low_albedo_dropout', 'grazing_dropout', 'specular_dropout', 'textureless_dropout',
                           'range_limit', 'incidence_angle', 'edge_flying_pixels', 'none']],
   ['alt', 'alt_hidden_', ['low_albedo_dropout', 'grazing_dropout', 'textureless_dropout', 'range_limit',
-                          'edge_flying_pixels', 'none']],
+                          'edge_flying_pixels', 'specular_dropout', 'none']],
 ]
 foreach sweep : hidden_sweeps
   foreach effect : sweep[2]

@@ -10,6 +10,7 @@ import io
 import os
 import shutil
 import sqlite3
+import tempfile
 import unittest
 
 import rsdtest
@@ -97,6 +98,21 @@ class Ir(RsdTestCase):
             self.assertIn(n, names)
         self.assertTrue((decode_y8(names["ir/000001.png"]) == irs[1]).all())
         self.assertTrue((decode_y8(names["ir_median.png"]) == med).all())
+        # rsdctl scene export, then scene.import of that directory: the IR comes back
+        with tempfile.TemporaryDirectory() as tmp:
+            out = os.path.join(tmp, "scene")
+            self.assertCtl(d.rsdctl("scene", "export", sid, out, "--no-noise"))
+            self.assertEqual(len(os.listdir(os.path.join(out, "ir"))), len(rows))
+            job = c.call("scene.import", {"path": out})["job_id"]
+            msgs = c.collect_until(lambda m: m.get("method") == "job.state" and m["params"]["job_id"] == job
+                                   and m["params"]["state"] in ("done", "failed", "cancelled"))
+            st = msgs[-1]["params"]
+            self.assertEqual(st["state"], "done", st)
+            back = db_query(d.db, "SELECT idx, ir_png FROM frames WHERE scene_id = ? ORDER BY idx",
+                            (st["result"]["scene_id"],))
+            self.assertEqual(len(back), len(rows))
+            for r in back:
+                self.assertTrue((decode_y8(r["ir_png"]) == irs[r["idx"]]).all(), "frame %d" % r["idx"])
 
     def test_database_from_before_the_migration(self):
         np = rsdtest.np

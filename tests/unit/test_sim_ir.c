@@ -217,6 +217,28 @@ int main(void) {
                         CHECK(ns_far_matte == 0);
                         if (idx == 0)   /* the daemon's default scene: what saturates is glossy */
                                 CHECK(ns > 0 && ns_glossy == ns);
+                        /* with the scene's auto-exposure the matte surfaces do not clip (but for
+                         * noise on the last 0.5%), the glossy ones facing the camera still do */
+                        rsd_sim_ir_params pe = p;
+                        pe.exposure = rsd_sim_ir_auto_exposure(r, &p);
+                        rsd_sim_synthesize_ir(r, &pe, 8, 1.0, a);
+                        size_t nsm = 0, nsg = 0, ng_facing = 0, nmat = 0;
+                        for (size_t i = 0; i < r->n; i++) {
+                                bool glossy = (r->mask[i] & RSD_SIM_PIX_GLOSSY) != 0;
+                                if (!(r->z[i] > 0))
+                                        continue;
+                                nmat += !glossy;
+                                nsm += !glossy && a[i] == 255;
+                                if (glossy && r->gloss[i] >= 0.5 && r->cos_inc[i] > 0.98) {
+                                        ng_facing++;
+                                        nsg += a[i] == 255;
+                                }
+                        }
+                        printf("  auto-exposure %.3f: matte saturated %.4f, glossy facing (cos > 0.98) saturated %zu of %zu\n",
+                               pe.exposure, nmat ? (double) nsm / nmat : 0.0, nsg, ng_facing);
+                        CHECK(pe.exposure > 0 && pe.exposure <= 1);
+                        CHECK(nmat == 0 || (double) nsm / nmat < 0.006);
+                        CHECK(nsg == ng_facing);
                         rsd_sim_render_free(r);
                         rsd_sim_scene_free(s);
                 }
