@@ -29,6 +29,7 @@ def main():
     ap.add_argument("--gen", type=int, default=5)
     ap.add_argument("--warmup", type=int, default=2)
     ap.add_argument("--json", action="store_true")
+    ap.add_argument("--variant", default="calibrated", choices=("calibrated", "thesis"))
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
     try:
@@ -36,7 +37,7 @@ def main():
     except RuntimeError:
         pass
     torch.manual_seed(1)
-    cfg = R.default_config(a.size)
+    cfg = R.default_config(a.size, a.variant)
     m = R.RsdVae(cfg).init_dcgan()
     opt = m.optimizer()
     s, b, zd = a.size, a.batch, cfg["z_dim"]

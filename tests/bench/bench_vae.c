@@ -30,12 +30,13 @@
 #include "daemon/vae/vae.h"
 
 enum {
-        ARG_SIZE = 0x100, ARG_BATCH, ARG_THREADS, ARG_STEPS, ARG_GEN, ARG_WARMUP, ARG_JSON, ARG_SGEMM_PEAK,
+        ARG_SIZE = 0x100, ARG_BATCH, ARG_THREADS, ARG_STEPS, ARG_GEN, ARG_WARMUP, ARG_JSON, ARG_SGEMM_PEAK, ARG_VARIANT,
 };
 
 typedef struct bench {
         int size, batch, threads, steps, gen, warmup;
         bool json, sgemm_peak;
+        rsd_vae_variant variant;
 } bench;
 
 static double now_s(void) {
@@ -204,6 +205,7 @@ static int run_model(const bench *b) {
         rsd_vae_config c;
         char err[256] = "";
         rsd_vae_config_default(&c, b->size);
+        c.variant = b->variant;
         int r = rsd_vae_config_check(&c, err, sizeof(err));
         if (r < 0) {
                 fprintf(stderr, "bench_vae: %s\n", err);
@@ -211,7 +213,7 @@ static int run_model(const bench *b) {
         }
         const size_t s2 = (size_t)b->size * b->size, nb = (size_t)b->batch;
         float *cond = malloc(nb * 4 * s2 * sizeof(float)), *target = malloc(nb * 2 * s2 * sizeof(float)),
-              *out = malloc(nb * 2 * s2 * sizeof(float));
+              *out = malloc(nb * rsd_vae_out_channels(&c) * s2 * sizeof(float));
         if (!cond || !target || !out)
                 return die("data", -ENOMEM);
         fill_uniform(cond, nb * 4 * s2, 3);
@@ -304,9 +306,11 @@ int main(int argc, char **argv) {
                 { "threads", required_argument, NULL, ARG_THREADS }, { "steps", required_argument, NULL, ARG_STEPS },
                 { "gen", required_argument, NULL, ARG_GEN },       { "warmup", required_argument, NULL, ARG_WARMUP },
                 { "json", no_argument, NULL, ARG_JSON },           { "sgemm-peak", no_argument, NULL, ARG_SGEMM_PEAK },
+                { "variant", required_argument, NULL, ARG_VARIANT },
                 { "help", no_argument, NULL, 'h' },                {}
         };
-        bench b = { .size = 128, .batch = 20, .threads = 2, .steps = 5, .gen = 5, .warmup = 2 };
+        bench b = { .size = 128, .batch = 20, .threads = 2, .steps = 5, .gen = 5, .warmup = 2,
+                    .variant = RSD_VAE_CALIBRATED };
         int c;
         while ((c = getopt_long(argc, argv, "h", opts, NULL)) >= 0) {
                 switch (c) {
@@ -318,9 +322,15 @@ int main(int argc, char **argv) {
                 case ARG_WARMUP: b.warmup = atoi(optarg); break;
                 case ARG_JSON: b.json = true; break;
                 case ARG_SGEMM_PEAK: b.sgemm_peak = true; break;
+                case ARG_VARIANT:
+                        if (rsd_vae_variant_from_string(optarg, &b.variant) < 0) {
+                                fprintf(stderr, "bench_vae: --variant is calibrated or thesis\n");
+                                return 2;
+                        }
+                        break;
                 case 'h':
                         printf("usage: %s [--size S] [--batch B] [--threads T] [--steps N] [--gen N] [--warmup N] "
-                               "[--json] [--sgemm-peak]\n", argv[0]);
+                               "[--variant calibrated|thesis] [--json] [--sgemm-peak]\n", argv[0]);
                         return 0;
                 default: return 2;
                 }
