@@ -104,6 +104,8 @@ static int simple_call(const char *method, cJSON *params, void (*show)(const cJS
         return r;
 }
 
+static const char *ids_line(const cJSON *a, char *buf, size_t n);
+
 static const char *effects_line(const cJSON *a, char *buf, size_t n) {
         const cJSON *e;
         size_t len = 0;
@@ -209,10 +211,10 @@ static void show_version(const cJSON *v) {
         if (cJSON_IsObject(fit)) {
                 char tr[256], va[256];
                 double nll;
-                kv_print(stdout, 12, "trained on", "scenes %s", effects_line(cJSON_GetObjectItemCaseSensitive(fit,
-                                                                                 "train_scenes"), tr, sizeof(tr)));
-                kv_print(stdout, 12, "held out", "scenes %s", effects_line(cJSON_GetObjectItemCaseSensitive(fit,
-                                                                               "val_scenes"), va, sizeof(va)));
+                kv_print(stdout, 12, "trained on", "scenes %s", ids_line(cJSON_GetObjectItemCaseSensitive(fit,
+                                                                             "train_scenes"), tr, sizeof(tr)));
+                kv_print(stdout, 12, "held out", "scenes %s", ids_line(cJSON_GetObjectItemCaseSensitive(fit,
+                                                                           "val_scenes"), va, sizeof(va)));
                 if (json_num(fit, "nll_best", &nll))
                         kv_print(stdout, 12, "train NLL", "%.5g nats per pixel-frame", nll);
                 if (vae && json_num(fit, "best_val_loss", &nll))

@@ -188,6 +188,11 @@ class NoiseModel(rsdtest.RsdTestCase):
         self.assertEqual(j["version"], 2)
         r = self.assertCtl(d.rsdctl("model", "show", "rig"))
         self.assertIn("axial_noise.s", r.stdout)
+        # the split, by scene id (train and held-out together are the scenes of the fit)
+        fit = j["fit"]
+        split = sorted(fit["train_scenes"] + fit["val_scenes"])
+        self.assertEqual(split, sorted(ids))
+        self.assertRegex(r.stdout, r"trained on: scenes %s\b" % ",".join(map(str, fit["train_scenes"])))
         self.assertIn("95% CI", r.stdout)
         r = self.assertCtl(d.rsdctl("model", "history", "rig"))
         self.assertIn("Held-out score", r.stdout)
