@@ -17,7 +17,7 @@ static int meta_load(rsd_store *s, rsd_noise_scene *sc) {
         int rc = sqlite3_prepare_v2(rsd_store_db(s),
                                     "SELECT s.width, s.height, s.fx, s.fy, s.cx, s.cy, s.baseline_m, s.depth_scale, "
                                     "s.label, c.model, (SELECT count(*) FROM frames f WHERE f.scene_id = s.id AND "
-                                    "coalesce(f.rejected, 0) = 0) FROM scenes s JOIN cameras c ON c.id = s.camera_id "
+                                    "f.rejected = 0) FROM scenes s JOIN cameras c ON c.id = s.camera_id "
                                     "WHERE s.id = ?1", -1, &st, NULL);
         if (rc != SQLITE_OK)
                 return rsd_store_fail(s, rc);
@@ -238,7 +238,7 @@ static int batch_run(frame_batch *b, rsd_noise_frame_fn fn, void *user) {
 int rsd_noise_scene_frames(rsd_store *s, const rsd_noise_scene *sc, rsd_noise_frame_fn fn, void *user) {
         sqlite3_stmt *st;
         int rc = sqlite3_prepare_v2(rsd_store_db(s), "SELECT idx, depth_png FROM frames WHERE scene_id = ?1 AND "
-                                    "coalesce(rejected, 0) = 0 ORDER BY idx", -1, &st, NULL);
+                                    "rejected = 0 ORDER BY idx", -1, &st, NULL);
         if (rc != SQLITE_OK)
                 return rsd_store_fail(s, rc);
         sqlite3_bind_int64(st, 1, sc->id);

@@ -175,6 +175,21 @@ class NoiseModel(rsdtest.RsdTestCase):
         self.assertEqual(p.returncode, 0)
         self.assertIn("low_albedo_dropout.i50", p.stdout)
 
+    def test_fit_reads_the_frames_processing_kept(self):
+        """scene.process max_frames N: the fit reads those N frames' kept ones, not the
+        frames past N, which processing never considered."""
+        d = self.daemon()
+        sid, _, _, _ = self.record(d, frames=20)
+        c = self.client(d, timeout=600)
+        c.call("events.subscribe", {"topics": ["job"]})
+        noiseloop.run_job(self, c, "scene.process", {"id": sid, "max_frames": 8})
+        c.call("model.create", {"name": "m"})
+        fit = noiseloop.run_job(self, c, "model.fit", {"name": "m", "scenes": [sid], "max_pixels": 2000})
+        f = fit["fit"]
+        self.assertGreater(f["pixels"], 0)
+        self.assertLessEqual(f["pixel_frames"], 8 * f["pixels"], f)
+        self.assertGreater(f["pixel_frames"], 4 * f["pixels"], f)
+
     def test_rsdctl_model(self):
         d = self.daemon()
         ids = noiseloop.record_scenes(self, d, 2, 15)
