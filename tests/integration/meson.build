@@ -20,6 +20,7 @@ integration_tests = [
   ['test_model_improve', 180],
   ['test_vae_train', 400],
   ['test_augment', 240],
+  ['test_downstream', 600],
   ['test_usb_camera', 300],
 ]
 

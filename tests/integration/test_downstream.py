@@ -32,6 +32,10 @@ class Downstream(unittest.TestCase):
     def setUpClass(cls):
         if TORCH_ERROR:
             raise unittest.SkipTest(TORCH_ERROR)
+        if os.environ.get("RSD_SANITIZED") == "1":
+            # the daemon paths it drives (record, process, fit, train, augment) run under the
+            # sanitizers in test_augment and test_vae_train; this checks the experiment's plumbing
+            raise unittest.SkipTest("the downstream experiment runs in the plain build only")
         cls.tmp = tempfile.TemporaryDirectory(prefix="rsdit-downstream-")
         cls.png = os.path.join(cls.tmp.name, "downstream.png")
         env = dict(os.environ, RSD_BUILD_DIR=rsdtest.BUILD_DIR)
