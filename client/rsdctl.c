@@ -963,9 +963,11 @@ static const verb verbs[] = {
                 .name = "train start", .run = verb_train_start, .min_args = 0, .max_args = 0, .args = "",
                 .summary = "Train a learned noise generator (a VAE) as a background job",
                 .description =
-                        "Trains the thesis's conditional VAE (encoder of the residual and dropout, decoder\n"
-                        "conditioned on the scene's RGB-D proxy ground truth) on processed scenes, one\n"
-                        "camera at a time. An epoch is one pass over every kept frame of the training\n"
+                        "Trains a conditional VAE after the thesis's (encoder of the residual and dropout,\n"
+                        "decoder conditioned on the scene's RGB-D proxy ground truth) on processed scenes,\n"
+                        "one camera at a time. --variant calibrated (the default) predicts each pixel's\n"
+                        "dropout probability and noise and is trained by their likelihood; --variant\n"
+                        "thesis is the thesis's network and loss, for reference. An epoch is one pass over every kept frame of the training\n"
                         "scenes; after each the held-out loss is measured and a checkpoint written, so the\n"
                         "job resumes where it was after a restart or a crash. Stops after --patience\n"
                         "epochs without improvement or after --epochs. The best weights become model\n"
