@@ -383,10 +383,6 @@ void rsd_bce_logits_backward(size_t count, const float *logit, const float *labe
         }
 }
 
-static double clamp_t(float t) {
-        return t < -RSD_GAUSS_T_CLAMP ? -RSD_GAUSS_T_CLAMP : t > RSD_GAUSS_T_CLAMP ? RSD_GAUSS_T_CLAMP : t;
-}
-
 double rsd_gauss_nll_forward(size_t count, const float *mu, const float *t, const float *r, const float *label,
                              float ln_sigma0, size_t *n_valid) {
         const double half_ln_2pi = 0.5 * log(2 * M_PI);
@@ -395,7 +391,7 @@ double rsd_gauss_nll_forward(size_t count, const float *mu, const float *t, cons
         for (size_t i = 0; i < count; i++) {
                 if (label[i] > 0)
                         continue;
-                double ls = ln_sigma0 + clamp_t(t[i]), z = ((double)r[i] - mu[i]) * exp(-ls);
+                double ls = rsd_gauss_log_sigma(ln_sigma0, t[i]), z = ((double)r[i] - mu[i]) * exp(-ls);
                 s += 0.5 * z * z + ls + half_ln_2pi;
                 nv++;
         }
@@ -409,7 +405,7 @@ void rsd_gauss_nll_backward(size_t count, const float *mu, const float *t, const
         for (size_t i = 0; i < count; i++) {
                 if (label[i] > 0)
                         continue;
-                double ls = ln_sigma0 + clamp_t(t[i]), inv = exp(-ls), z = ((double)r[i] - mu[i]) * inv;
+                double ls = rsd_gauss_log_sigma(ln_sigma0, t[i]), inv = exp(-ls), z = ((double)r[i] - mu[i]) * inv;
                 dmu[i] += scale * (float)(-z * inv);
                 if (t[i] >= -RSD_GAUSS_T_CLAMP && t[i] <= RSD_GAUSS_T_CLAMP)
                         dt[i] += scale * (float)(1.0 - z * z);

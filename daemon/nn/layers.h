@@ -79,6 +79,10 @@ double rsd_gauss_nll_forward(size_t count, const float *mu, const float *t, cons
 void rsd_gauss_nll_backward(size_t count, const float *mu, const float *t, const float *r, const float *label,
                             float ln_sigma0, float scale, float *dmu, float *dt);
 #define RSD_GAUSS_T_CLAMP 10.0f
+/* ln σ of those layers: ln_sigma0 + clamp(t, ±RSD_GAUSS_T_CLAMP). */
+static inline double rsd_gauss_log_sigma(float ln_sigma0, float t) {
+        return ln_sigma0 + (t < -RSD_GAUSS_T_CLAMP ? -RSD_GAUSS_T_CLAMP : t > RSD_GAUSS_T_CLAMP ? RSD_GAUSS_T_CLAMP : t);
+}
 
 /* One Adam step (t >= 1 counts steps including this one), torch.optim.Adam without weight
  * decay: m = β1·m + (1−β1)·g; v = β2·v + (1−β2)·g²;

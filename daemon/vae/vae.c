@@ -603,17 +603,18 @@ static int check_call(const rsd_vae *v, const float *cond, const float *target, 
 }
 
 /* Latent dimensions whose batch KL is at least 0.01 nats ("active units", Burda et al.). */
-static int kl_active(const rsd_vae *v, int n) {
-        int zd = v->cfg.z_dim, active = 0;
-        for (int j = 0; j < zd; j++) {
-                double s = 0;
-                for (int i = 0; i < n; i++) {
-                        size_t k = (size_t)i * zd + j;
-                        s += -0.5 * (1.0 + v->logvar[k] - (double)v->mu[k] * v->mu[k] - exp(v->logvar[k]));
-                }
-                active += s / n >= 0.01;
-        }
+static int kl_active_of(const double *kl_dim, int zdim) {
+        int active = 0;
+        for (int j = 0; j < zdim; j++)
+                active += kl_dim[j] >= 0.01;
         return active;
+}
+
+static int kl_active(const rsd_vae *v, int n) {
+        int zd = v->cfg.z_dim;
+        double kl_dim[zd > 0 ? zd : 1];
+        rsd_kl_per_dim(n, zd, v->mu, v->logvar, kl_dim);
+        return kl_active_of(kl_dim, zd);
 }
 
 /* The calibrated loss (vae.h): Bernoulli × Gaussian NLL per value, free-bits KL. The output
@@ -637,7 +638,7 @@ static void calibrated_losses(rsd_vae *v, const float *target, int n, rsd_vae_lo
         if (out)
                 *out = (rsd_vae_losses){ .total = (c + g) / nss + v->cfg.beta * kl_fb / (double)ss,
                                          .residual_mse = nvalid ? g / (double)nvalid : 0, .dropout_mse = c / nss,
-                                         .kl = kl, .kl_active = kl_active(v, n) };
+                                         .kl = kl, .kl_active = kl_active_of(kl_dim, zd) };
 }
 
 /* Forward through encoder and decoder, and the losses. */

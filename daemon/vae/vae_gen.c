@@ -123,10 +123,8 @@ static int calibrated_frame(rsd_vae_gen *g, const float *o, const float *gt_m, i
         int S = c->size, k;
         size_t ss = (size_t)S * S, np = (size_t)w * (size_t)h;
         float ls0 = logf(c->sigma0);
-        for (size_t i = 0; i < ss; i++) {
-                float t = o[ss + i];
-                g->plane[i] = ls0 + (t < -RSD_GAUSS_T_CLAMP ? -RSD_GAUSS_T_CLAMP : t > RSD_GAUSS_T_CLAMP ? RSD_GAUSS_T_CLAMP : t);
-        }
+        for (size_t i = 0; i < ss; i++)
+                g->plane[i] = (float)rsd_gauss_log_sigma(ls0, o[ss + i]);
         if ((k = rsd_image_resize_f32(o, S, S, g->up_res, w, h, 0)) < 0 ||
             (k = rsd_image_resize_f32(g->plane, S, S, g->up_sigma, w, h, 0)) < 0 ||
             (k = rsd_image_resize_f32(o + 2 * ss, S, S, g->up_drop, w, h, 0)) < 0)
